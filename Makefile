@@ -1,0 +1,26 @@
+# Two entry points on a fresh machine: `make demo` and `make test` (each builds .venv first).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+TORCH := torch==2.13.0  # the CPU wheel on this machine's disk; a plain "torch" would pull a CUDA build
+
+$(PY):
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q $(TORCH)
+
+.PHONY: demo test lint convergence
+demo: $(PY)
+	$(PY) -m pip install -q -e .
+	$(PY) examples/quickstart.py
+
+test: $(PY)
+	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pytest
+
+lint: $(PY)
+	$(PY) -m pip install -q "ruff>=0.6"
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+convergence: $(PY)
+	$(PY) -m pip install -q -e ".[test]"
+	$(PY) examples/reference_cases.py

@@ -1,0 +1,215 @@
+r"""Convex cones and sets with their projections.
+
+A constraint block asks that its residual lie in a closed convex set
+:math:`\mathcal K`. Every set here provides the Euclidean projection
+:math:`P_{\mathcal K}` and the *displacement* :math:`z - P_{\mathcal K}(z)`,
+whose norm is :math:`\operatorname{dist}(z, \mathcal K)`. Cones also provide the
+projection onto the polar cone
+:math:`\mathcal K^\circ = \{y : \langle y, x\rangle \le 0\ \forall x \in \mathcal K\}`;
+by Moreau's decomposition :math:`z = P_{\mathcal K}(z) + P_{\mathcal K^\circ}(z)`
+with orthogonal parts, so for a cone the displacement *is* :math:`P_{\mathcal K^\circ}(z)`.
+
+Every method is batched: a tensor of shape ``(R, *event)`` holds ``R`` rows and
+the set acts on each row independently, with no Python loop over rows.
+Elementwise sets (``event_ndim == 0``) act on each entry; :class:`SecondOrder`
+acts on the last dim (``event_ndim == 1``).
+
+Writing your own set: subclass :class:`ConvexSet` (or :class:`Cone`),
+implement :meth:`~ConvexSet.project` (and :meth:`~Cone.project_polar` for a
+cone), set :attr:`~ConvexSet.event_ndim`, and override
+:meth:`~ConvexSet.check_shape` if the set only fits some residual shapes.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+
+import torch
+from torch import Tensor
+
+__all__ = ["Box", "Cone", "ConvexSet", "Nonnegative", "Nonpositive", "SecondOrder", "Zero"]
+
+
+def row_norms(x: Tensor) -> Tensor:
+    """The 2-norm of each row of ``x`` over its trailing dims (shape ``(R, ...)`` to ``(R,)``)."""
+    if x.ndim == 1:
+        return x.abs()
+    return torch.linalg.vector_norm(x, dim=tuple(range(1, x.ndim)))
+
+
+class ConvexSet(ABC):
+    """A closed convex set, applied row by row.
+
+    Attributes:
+        event_ndim: How many trailing dims form one copy of the set
+            (0: elementwise; 1: the last dim, as for a second-order cone).
+    """
+
+    event_ndim: int = 0
+
+    @abstractmethod
+    def project(self, z: Tensor) -> Tensor:
+        r"""Euclidean projection :math:`P_{\mathcal K}(z)`, the nearest point of the set."""
+
+    def displacement(self, z: Tensor) -> Tensor:
+        r""":math:`z - P_{\mathcal K}(z)`; its norm is :math:`\operatorname{dist}(z, \mathcal K)`."""
+        return z - self.project(z)
+
+    def violation(self, c: Tensor) -> Tensor:
+        r"""Per-row distance :math:`\operatorname{dist}(c_r, \mathcal K)` of ``c`` of shape ``(R, ...)``.
+
+        The distance of a row is the 2-norm of its displacement over all its
+        trailing dims, so a row may hold several copies of the set.
+        """
+        return row_norms(self.displacement(c))
+
+    def check_shape(self, shape: tuple[int, ...]) -> None:
+        """Raise ``ValueError`` if the set cannot act on a residual of ``shape``.
+
+        Args:
+            shape: The full residual shape (with the row dim if there is one).
+        """
+        if len(shape) < self.event_ndim:
+            raise ValueError(
+                f"{self!r} acts on the last {self.event_ndim} dim(s), "
+                f"but the residual shape {tuple(shape)} has only {len(shape)}"
+            )
+
+
+class Cone(ConvexSet):
+    """A closed convex cone: a set that also provides the polar projection."""
+
+    @abstractmethod
+    def project_polar(self, z: Tensor) -> Tensor:
+        r"""Projection :math:`P_{\mathcal K^\circ}(z)` onto the polar cone."""
+
+    def displacement(self, z: Tensor) -> Tensor:
+        r"""Moreau: :math:`z - P_{\mathcal K}(z) = P_{\mathcal K^\circ}(z)`."""
+        return self.project_polar(z)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class Zero(Cone):
+    r"""The zero cone :math:`\{0\}` (equality constraints :math:`c = 0`); its polar is the whole space."""
+
+    def project(self, z: Tensor) -> Tensor:
+        return torch.zeros_like(z)
+
+    def project_polar(self, z: Tensor) -> Tensor:
+        return z
+
+
+class Nonpositive(Cone):
+    r"""The nonpositive orthant (:math:`c \le 0`); its polar is the nonnegative orthant."""
+
+    def project(self, z: Tensor) -> Tensor:
+        return z.clamp(max=0)
+
+    def project_polar(self, z: Tensor) -> Tensor:
+        return z.clamp(min=0)
+
+
+class Nonnegative(Cone):
+    r"""The nonnegative orthant (:math:`c \ge 0`); its polar is the nonpositive orthant."""
+
+    def project(self, z: Tensor) -> Tensor:
+        return z.clamp(min=0)
+
+    def project_polar(self, z: Tensor) -> Tensor:
+        return z.clamp(max=0)
+
+
+class SecondOrder(Cone):
+    r"""The second-order (Lorentz) cone :math:`\{(t, x) : \lVert x\rVert_2 \le t\}` on the last dim, ``t`` first.
+
+    The cone is self-dual, so its polar is :math:`-\mathcal K` and
+    :math:`P_{\mathcal K^\circ}(z) = -P_{\mathcal K}(-z)`. With
+    :math:`z = (t, x)`:
+
+    .. math::
+        P_{\mathcal K}(z) = \begin{cases}
+        z & \lVert x\rVert \le t \\
+        0 & \lVert x\rVert \le -t \\
+        \tfrac{t + \lVert x\rVert}{2}\,\bigl(1, x / \lVert x\rVert\bigr) & \text{otherwise.}
+        \end{cases}
+
+    A residual of shape ``(N, 1 + d)`` holds one cone per row; shape ``(1 + d,)``
+    is a single cone with no row index. ``d >= 1``.
+    """
+
+    event_ndim = 1
+
+    def project(self, z: Tensor) -> Tensor:
+        t, x = z[..., :1], z[..., 1:]
+        nx = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+        half = (t + nx) / 2
+        mid = torch.cat([half, half * x / nx.clamp_min(torch.finfo(z.dtype).tiny)], dim=-1)
+        return torch.where(nx <= t, z, torch.where(nx <= -t, torch.zeros_like(z), mid))
+
+    def project_polar(self, z: Tensor) -> Tensor:
+        return -self.project(-z)
+
+    def check_shape(self, shape: tuple[int, ...]) -> None:
+        super().check_shape(shape)
+        if shape[-1] < 2:
+            raise ValueError(
+                f"SecondOrder needs a trailing dim of 1 + d >= 2 (t first, then x), got residual shape {tuple(shape)}"
+            )
+
+
+class Box(ConvexSet):
+    r"""The box :math:`\{c : l \le c \le u\}`, elementwise; a set, not a cone (it has no polar).
+
+    Args:
+        lower: Scalar or tensor broadcastable to the row's trailing shape
+            (``-inf`` for no bound).
+        upper: Likewise (``+inf`` for no bound).
+    """
+
+    def __init__(self, lower: float | Tensor = -math.inf, upper: float | Tensor = math.inf) -> None:
+        lo, up = torch.as_tensor(lower), torch.as_tensor(upper)
+        if lo.is_complex() or up.is_complex():
+            raise ValueError("Box bounds must be real")
+        if torch.isnan(lo).any() or torch.isnan(up).any():
+            raise ValueError("Box bounds must not be NaN")
+        try:
+            bad = bool((lo > up).any())
+        except RuntimeError as err:
+            raise ValueError(f"Box bounds of shapes {tuple(lo.shape)} and {tuple(up.shape)} do not broadcast") from err
+        if bad:
+            raise ValueError("Box needs lower <= upper everywhere")
+        self.lower: float | Tensor = float(lo) if lo.ndim == 0 else lo
+        self.upper: float | Tensor = float(up) if up.ndim == 0 else up
+
+    def project(self, z: Tensor) -> Tensor:
+        lo, up = self.lower, self.upper
+        if isinstance(lo, float) and isinstance(up, float):
+            return z.clamp(min=lo, max=up)
+        lo_t = torch.as_tensor(lo, dtype=z.dtype, device=z.device)
+        up_t = torch.as_tensor(up, dtype=z.dtype, device=z.device)
+        return torch.minimum(torch.maximum(z, lo_t), up_t)
+
+    def check_shape(self, shape: tuple[int, ...]) -> None:
+        # Bounds broadcast against one row: the trailing shape shape[1:] of a
+        # row-indexed residual (any residual with ndim >= 1), or () for a scalar.
+        row = tuple(shape[1:])
+        for name, b in (("lower", self.lower), ("upper", self.upper)):
+            if isinstance(b, Tensor):
+                try:
+                    fits = torch.broadcast_shapes(b.shape, row) == row
+                except RuntimeError:
+                    fits = False
+                if not fits:
+                    raise ValueError(
+                        f"Box {name} bound of shape {tuple(b.shape)} does not broadcast to "
+                        f"a row of the residual (row shape {row}, residual shape {tuple(shape)})"
+                    )
+
+    def __repr__(self) -> str:
+        def fmt(b: float | Tensor) -> str:
+            return repr(b) if isinstance(b, float) else f"tensor{tuple(b.shape)}"
+
+        return f"Box(lower={fmt(self.lower)}, upper={fmt(self.upper)})"

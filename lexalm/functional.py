@@ -1,0 +1,106 @@
+r"""The pure tensor math of the (hierarchical) inexact augmented Lagrangian method.
+
+No state and no host synchronization: these work under ``torch.func`` and
+``torch.compile``. Shapes: a residual ``c`` and its multipliers ``lam`` have
+shape ``(R, *row)`` (``R`` rows); ``gamma`` is a positive float or 0-d tensor.
+
+With :math:`z = c - \lambda/\gamma` and :math:`d = z - P_{\mathcal K}(z)`
+(for a cone :math:`d = P_{\mathcal K^\circ}(z)`), a block contributes to the
+augmented Lagrangian (up to the constant :math:`-\lVert\lambda\rVert^2/(2\gamma)`,
+see :func:`penalty_term`)
+
+.. math::
+    \frac{\gamma}{2}\,\lVert d\rVert^2 \quad(\text{sum})
+    \qquad\text{or}\qquad
+    \frac{\gamma}{2R}\,\lVert d\rVert^2 \quad(\text{mean}),
+
+and the multiplier update of Algorithm 1 is :math:`\lambda^{+} = -\gamma\, d`.
+Multipliers follow the paper's sign: :math:`\lambda \in -\mathcal K^\circ`
+and the Lagrangian is :math:`f - \langle\lambda, c\rangle` (cvxpy, Cooper and
+most texts report :math:`\mu = -\lambda`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from torch import Tensor
+
+from .cones import ConvexSet, row_norms
+
+Reduction = Literal["mean", "sum"]
+
+__all__ = [
+    "Reduction",
+    "displacement",
+    "multiplier_update",
+    "penalty_term",
+    "row_norms",
+    "shift_estimate",
+]
+
+
+def displacement(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:
+    r""":math:`d = z - P_{\mathcal K}(z)` at the shifted point :math:`z = c - \lambda/\gamma`."""
+    return cone.displacement(c - lam / gamma)
+
+
+def penalty_term(
+    c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet, reduction: Reduction = "sum"
+) -> Tensor:
+    r"""A block's augmented-Lagrangian term, summed or averaged over rows.
+
+    .. math::
+        \frac{\gamma}{2}\lVert d\rVert^2 - \frac{1}{2\gamma}\lVert\lambda\rVert^2
+        = \frac{\gamma}{2}\lVert c - p\rVert^2 - \langle\lambda, c - p\rangle,
+        \qquad p = P_{\mathcal K}(z),\; d = z - p,\; z = c - \lambda/\gamma.
+
+    The paper drops the constant :math:`-\lVert\lambda\rVert^2/(2\gamma)`; it does not
+    change the gradient :math:`\gamma d\,\partial c`, but keeping it makes the value
+    meaningful (at a feasible point with :math:`\lambda` optimal it is
+    :math:`-\langle\lambda, c\rangle`, the ordinary Lagrangian term) and, written as
+    on the right, free of the cancellation of two terms of size
+    :math:`\lVert\lambda\rVert^2/\gamma` that grow without bound on an infeasible
+    level: line searches (LBFGS) keep their precision on long runs.
+    ``"mean"`` divides by the number of rows ``R`` (zero rows give 0): on the
+    full residual of ``N`` rows that is the ``"sum"`` term with
+    :math:`\gamma/N` and :math:`\lambda/N`, so the multiplier update is the
+    same formula.
+
+    Args:
+        c: Residual rows, shape ``(R, *row)``.
+        lam: Their multipliers, same shape.
+        gamma: The block's penalty :math:`\gamma > 0`.
+        cone: The block's cone or set.
+        reduction: ``"sum"`` (the paper's formula) or ``"mean"``.
+
+    Returns:
+        A 0-d tensor, differentiable in ``c``.
+    """
+    r = c - cone.project(c - lam / gamma)
+    value = 0.5 * gamma * r.square().sum() - (lam * r).sum()
+    if reduction == "mean":
+        value = value / max(c.shape[0], 1)
+    return value
+
+
+def multiplier_update(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:
+    r"""Algorithm 1's multiplier line.
+
+    :math:`\lambda^{+} = -\gamma\,(z - P_{\mathcal K}(z))` with :math:`z = c - \lambda/\gamma`.
+    """
+    return -gamma * displacement(c, lam, gamma, cone)
+
+
+def shift_estimate(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:
+    r"""The closest-feasible shift estimate :math:`c - P_{\mathcal K}(z) = -(\lambda^{+} - \lambda)/\gamma`.
+
+    On an infeasible level it converges to the level's (weighted)
+    closest-feasible shift :math:`s` (:math:`c - s \in \mathcal K`); on a
+    feasible level it tends to 0 even while the multipliers grow, since there
+    the increment scales with the penalty of the lower level that pushes, not
+    with the level's own. Computed as :math:`c - P_{\mathcal K}(z)`, not from
+    the multiplier difference, which cancels catastrophically once
+    :math:`\lambda/\gamma` is large (long runs, float32).
+    """
+    return c - cone.project(c - lam / gamma)

@@ -1,0 +1,172 @@
+r"""Penalty schedules: plain callables ``i -> gamma_i`` of the outer iteration ``i`` (from 0).
+
+Any callable works as a schedule; the classes here are small, picklable and
+readable in a ``repr``. The outer counter lives in :class:`~lexalm.HierarchicalALM`,
+never in a schedule, so a checkpoint holds no callable.
+
+The theory (Theorem 1 of the paper, generalized to N levels) asks, on every
+level, :math:`\sum_i \gamma_i = \infty`, and between successive levels
+:math:`\gamma_{\text{low},i} / \gamma_{\text{high},i} \to 0`.
+:func:`check_hierarchy` tests both numerically over a finite horizon.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+__all__ = [
+    "Constant",
+    "Geometric",
+    "Harmonic",
+    "Polynomial",
+    "Schedule",
+    "check_hierarchy",
+    "default_schedules",
+    "evaluate",
+]
+
+Schedule = Callable[[int], float]
+
+
+@dataclass(frozen=True)
+class Constant:
+    r""":math:`\gamma_i = c`."""
+
+    value: float
+
+    def __call__(self, i: int) -> float:
+        return float(self.value)
+
+
+@dataclass(frozen=True)
+class Harmonic:
+    r""":math:`\gamma_i = c / (i + 1)`: the paper's :math:`\gamma_A` with :math:`c = 5`; :math:`\sum\gamma = \infty`."""
+
+    scale: float
+
+    def __call__(self, i: int) -> float:
+        return self.scale / (i + 1)
+
+
+@dataclass(frozen=True)
+class Polynomial:
+    r""":math:`\gamma_i = c\,(i + 1)^p`; :math:`\sum\gamma = \infty` iff :math:`p \ge -1`."""
+
+    scale: float
+    power: float
+
+    def __call__(self, i: int) -> float:
+        return self.scale * (i + 1) ** self.power
+
+
+@dataclass(frozen=True)
+class Geometric:
+    r""":math:`\gamma_i = c\,r^i`, stopped at ``cap`` (an upper cap for :math:`r > 1`, a floor for :math:`r < 1`).
+
+    With a cap the penalty is eventually constant, so a ratio of two such
+    schedules stops falling: the lexicographic limit of Theorem 1 then no
+    longer holds exactly.
+    """
+
+    scale: float
+    ratio: float
+    cap: float | None = None
+
+    def __call__(self, i: int) -> float:
+        if self.cap is not None:
+            log_value = math.log(self.scale) + i * math.log(self.ratio)
+            log_cap = math.log(self.cap)
+            if (log_value >= log_cap) if self.ratio >= 1 else (log_value <= log_cap):
+                return float(self.cap)
+        try:
+            return self.scale * self.ratio**i
+        except OverflowError:
+            return math.inf
+
+
+def default_schedules(num_levels: int) -> list[Schedule]:
+    r"""The default penalty of each level, highest priority first.
+
+    One level: :math:`\gamma = 15`. With :math:`N \ge 2` levels, level
+    :math:`p < N-1` gets :math:`15\,(i+1)^{N-2-p}` and the lowest level
+    :math:`5/(i+1)`: the paper's schedule for two levels; for any ``N``, every
+    level has :math:`\sum\gamma=\infty` and a ratio :math:`1/(i+1)` to the
+    level above (:math:`1/(3(i+1))` between the two lowest).
+    """
+    if num_levels < 1:
+        raise ValueError(f"need at least one level, got {num_levels}")
+    if num_levels == 1:
+        return [Constant(15.0)]
+    high: list[Schedule] = [Polynomial(15.0, num_levels - 2 - p) for p in range(num_levels - 1)]
+    return [*high, Harmonic(5.0)]
+
+
+def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
+    """``schedule(i)`` as a float, checked positive and finite.
+
+    Raises:
+        ValueError: naming the block and ``i`` when the value is not a positive
+            finite number.
+    """
+    try:
+        value = float(schedule(i))
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ValueError(f"block {name!r}: penalty schedule failed at i={i}: {err}") from err
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(
+            f"block {name!r}: penalty schedule gives {value!r} at outer iteration i={i}; "
+            "penalties must be positive and finite"
+        )
+    return value
+
+
+def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: int = 10_000) -> list[str]:
+    r"""Numerical checks of the theory's conditions over ``horizon`` outer iterations.
+
+    Args:
+        levels: Per level, highest priority first, the ``(block name, schedule)`` pairs.
+        horizon: How far to look.
+
+    Returns:
+        One message per condition that looks violated (empty if none):
+
+        * :math:`\sum_i\gamma_i` looks bounded on a block: the sum over
+          ``[horizon/10, horizon)`` adds less than 1% to the sum before it;
+        * a ratio :math:`\gamma_{\text{low}}/\gamma_{\text{high}}` between
+          successive levels (largest penalty below over smallest above) is not
+          falling toward 0: over the last decade of the horizon it shrinks by
+          less than 1%.
+        * a schedule gives a non-positive or non-finite value within the horizon.
+    """
+    msgs: list[str] = []
+    tail = max(horizon // 10, 1)
+    values: list[list[list[float]]] = []
+    for level in levels:
+        vals = []
+        for name, sched in level:
+            try:
+                v = [evaluate(sched, i, name) for i in range(horizon)]
+            except ValueError as err:
+                msgs.append(str(err))
+                return msgs
+            head, rest = math.fsum(v[:tail]), math.fsum(v[tail:])
+            if rest < 0.01 * head:
+                msgs.append(
+                    f"block {name!r}: the penalty sum looks bounded (sum over i<{tail}: {head:.4g}, "
+                    f"over {tail}<=i<{horizon}: {rest:.4g}); the theory needs sum(gamma) = inf"
+                )
+            vals.append(v)
+        values.append(vals)
+    for p in range(len(values) - 1):
+        hi = [min(col) for col in zip(*values[p])]
+        lo = [max(col) for col in zip(*values[p + 1])]
+        early, late = lo[tail - 1] / hi[tail - 1], lo[-1] / hi[-1]
+        if late > 0.99 * early:
+            msgs.append(
+                f"levels {p} and {p + 1}: the penalty ratio low/high is not falling toward 0 "
+                f"({early:.4g} at i={tail - 1}, {late:.4g} at i={horizon - 1}); without that the "
+                "limit is not lexicographic, the levels act as one weighted level"
+            )
+    return msgs

@@ -1,0 +1,264 @@
+"""Test problems with known lexicographic answers, and an exact-inner-solve ALM driver.
+
+The reference cases are copied here (the repo tests without ../shared). Each
+case: objective 0.5 * ||x - c||^2, levels from the highest priority down, all
+in the sum form of the augmented Lagrangian (``reduction="sum"``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm.cones import ConvexSet
+
+Fn = Callable[[Tensor], Tensor]
+
+
+@dataclass
+class Block:
+    level: int
+    cone: ConvexSet
+    fn: Fn  # x -> residual (1-D or (1+d,) for SOC)
+    shape: tuple[int, ...]
+
+
+@dataclass
+class Case:
+    name: str
+    c: list[float]
+    blocks: list[Block]
+    answer: list[float]
+    residuals: list[float]  # optimal violation per level
+    flat: list[float] | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def num_levels(self) -> int:
+        return 1 + max(b.level for b in self.blocks)
+
+
+def lin(rows: Sequence[Sequence[float]], rhs: Sequence[float]) -> Fn:
+    """x -> A x - b."""
+
+    def fn(x: Tensor) -> Tensor:
+        A = torch.tensor(rows, dtype=x.dtype)
+        return A @ x - torch.tensor(rhs, dtype=x.dtype)
+
+    fn.A, fn.b = rows, rhs  # type: ignore[attr-defined]
+    return fn
+
+
+NP, NN, Z = cones.Nonpositive(), cones.Nonnegative(), cones.Zero()
+
+CASES = [
+    Case(
+        "1",
+        [5.0],
+        [
+            Block(0, NP, lin([[1]], [1]), (1,)),
+            Block(1, NN, lin([[1]], [2]), (1,)),
+            Block(2, NP, lin([[1]], [0.5]), (1,)),
+        ],
+        [1.0],
+        [0, 1, 0.5],
+    ),
+    Case(
+        "2",
+        [0.3, -0.7, 2.0],
+        [Block(0, NN, lin([[1, 2, -1]], [3]), (1,)), Block(1, NP, lin([[1, 2, -1]], [-1]), (1,))],
+        [1.3166666666666667, 1.3333333333333333, 0.9833333333333333],
+        [0, 4],
+    ),
+    Case(
+        "3",
+        [0.0, 0.0, 7.0],
+        [Block(0, Z, lin([[1, 1, 0]], [2]), (1,)), Block(1, Z, lin([[1, 0, 0], [0, 1, 0]], [3, 3]), (2,))],
+        [1.0, 1.0, 7.0],
+        [0, 2 * math.sqrt(2)],
+    ),
+    Case(
+        "4",
+        [-2.0, 0.0],
+        [
+            Block(0, NP, lambda x: (x.norm() - 1).reshape(1), (1,)),
+            Block(1, NP, lambda x: ((x - torch.tensor([3.0, 4.0], dtype=x.dtype)).norm() - 0.5).reshape(1), (1,)),
+        ],
+        [0.6, 0.8],
+        [0, 3.5],
+    ),
+    Case(
+        "5",
+        [5.0, 5.0, 7.0],
+        [
+            Block(0, NP, lin([[1, 0, 0]], [0]), (1,)),
+            Block(1, NP, lin([[-1, 0, 0], [0, 1, 0]], [-1, 0]), (2,)),
+            Block(2, NN, lin([[1, 1, 0]], [3]), (1,)),
+        ],
+        [0.0, 0.0, 7.0],
+        [0, 1, 3],
+    ),
+    Case(
+        "6",
+        [1.0, 0.0],
+        [
+            Block(0, Z, lin([[1, 1]], [1]), (1,)),
+            Block(0, NN, lin([[1, 0], [0, 1]], [0, 0]), (2,)),
+            Block(1, NN, lin([[1, 0], [0, 1]], [0.6, 0.6]), (2,)),
+        ],
+        [0.5, 0.5],
+        [0, 0.1 * math.sqrt(2)],
+    ),
+    Case(
+        "7",
+        [1.0, 2.0, 3.0],
+        [Block(0, NN, lin([[1, 1, 0]], [2]), (1,)), Block(1, NP, lin([[1, 1, 0], [0, 0, 1]], [0, -1]), (2,))],
+        [0.5, 1.5, -1.0],
+        [0, 2],
+        flat=[0.0, 1.0, -1.0],
+    ),
+]
+CASE = {c.name: c for c in CASES}
+
+
+def soc_ball_case() -> Case:
+    """Case 4 with its balls written as second-order cones (t, x - p) with t = rho.
+
+    The SOC violation of (rho, y) with ||y|| = r > rho is (r - rho)/sqrt(2), so
+    the level-1 residual is 3.5/sqrt(2); the answer is unchanged, (0.6, 0.8).
+    """
+    soc = cones.SecondOrder()
+
+    def ball(p: Sequence[float], rho: float) -> Fn:
+        def fn(x: Tensor) -> Tensor:
+            return torch.cat([torch.tensor([rho], dtype=x.dtype), x - torch.tensor(p, dtype=x.dtype)])
+
+        return fn
+
+    return Case(
+        "4-soc",
+        [-2.0, 0.0],
+        [Block(0, soc, ball([0, 0], 1.0), (3,)), Block(1, soc, ball([3, 4], 0.5), (3,))],
+        [0.6, 0.8],
+        [0, 3.5 / math.sqrt(2)],
+    )
+
+
+def make_alm(
+    case: Case,
+    x: Tensor,
+    schedules: Sequence[Callable[[int], float]] | None,
+    flat: bool = False,
+    optimizer: torch.optim.Optimizer | None = None,
+    reduction: str = "sum",
+) -> HierarchicalALM:
+    opt = optimizer or torch.optim.LBFGS(
+        [x],
+        lr=1,
+        max_iter=1000,
+        tolerance_grad=1e-13,
+        tolerance_change=1e-16,
+        history_size=20,
+        line_search_fn="strong_wolfe",
+    )
+    blocks = [
+        ConstraintBlock(
+            f"b{k}",
+            b.cone,
+            priority=0 if flat else b.level,
+            penalty=None if schedules is None else schedules[0 if flat else b.level],
+            shape=b.shape,
+            reduction=reduction,
+            dtype=x.dtype,
+        )
+        for k, b in enumerate(case.blocks)
+    ]
+    return HierarchicalALM(opt, blocks, check_schedules=False)
+
+
+def residuals(case: Case, x: Tensor) -> dict[str, Tensor]:
+    return {f"b{k}": b.fn(x) for k, b in enumerate(case.blocks)}
+
+
+def objective(case: Case, x: Tensor) -> Tensor:
+    return 0.5 * (x - torch.tensor(case.c, dtype=x.dtype)).square().sum()
+
+
+def run_alm(
+    case: Case,
+    schedules: Sequence[Callable[[int], float]] | None,
+    outer: int,
+    flat: bool = False,
+    reduction: str = "sum",
+    dtype: torch.dtype = torch.float64,
+) -> tuple[HierarchicalALM, list[Tensor]]:
+    """Algorithm 1 with (near) exact inner solves by LBFGS; returns the ALM and x after each outer iteration."""
+    x = torch.tensor(case.c, dtype=dtype).requires_grad_(True)
+    alm = make_alm(case, x, schedules, flat=flat, reduction=reduction)
+    xs = []
+    for _ in range(outer):
+        inner_solve(alm, case, x)
+        alm.update_multipliers(residuals(case, x.detach()))
+        xs.append(x.detach().clone())
+    return alm, xs
+
+
+def inner_solve(alm: HierarchicalALM, case: Case, x: Tensor, rounds: int = 3) -> None:
+    def closure() -> Tensor:
+        alm.zero_grad()
+        loss = alm.lagrangian(objective(case, x), residuals(case, x))
+        loss.backward()
+        return loss
+
+    for _ in range(rounds):  # LBFGS restarts help on piecewise quadratics
+        alm.step(closure)
+        if x.grad is not None and float(x.grad.abs().max()) < 1e-11:
+            break
+
+
+def qp_levels(case: Case, flat: bool = False) -> list:
+    """The case's levels as :class:`exact.QPLevel` (linear cases only), for cvxpy."""
+    import numpy as np
+    from exact import QPLevel
+
+    out = []
+    for k in range(case.num_levels):
+        A, b, G, h = [], [], [], []
+        for blk in case.blocks:
+            if blk.level != k and not flat:
+                continue
+            rows, rhs = np.array(blk.fn.A, float), np.array(blk.fn.b, float)
+            if isinstance(blk.cone, cones.Zero):
+                A.append(rows), b.append(rhs)
+            elif isinstance(blk.cone, cones.Nonpositive):
+                G.append(rows), h.append(rhs)
+            else:  # Nonnegative: -(A x - b) <= 0
+                G.append(-rows), h.append(-rhs)
+        n = len(case.c)
+        cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)  # noqa: E731
+        out.append(QPLevel(cat(A, (0, n)), cat(b, (0,)), cat(G, (0, n)), cat(h, (0,))))
+        if flat:
+            break
+    return out
+
+
+def random_case(seed: int, num_levels: int, n: int = 6) -> Case:
+    """A seeded random QP with conflicting levels (equalities and inequalities), exact answers by cvxpy."""
+    import numpy as np
+    from exact import lexicographic, random_levels
+
+    rng = np.random.default_rng(seed)
+    levels = random_levels(rng, n, num_levels)
+    c = rng.normal(size=n)
+    blocks = []
+    for k, lv in enumerate(levels):
+        blocks.append(Block(k, cones.Zero(), lin(lv.A.tolist(), lv.b.tolist()), (lv.b.size,)))
+        blocks.append(Block(k, cones.Nonpositive(), lin(lv.G.tolist(), lv.h.tolist()), (lv.h.size,)))
+    x, viol = lexicographic(c, levels)
+    xf, _ = lexicographic(c, levels, flat=True)
+    return Case(f"qp{num_levels}-{seed}", c.tolist(), blocks, x.tolist(), viol, flat=xf.tolist())

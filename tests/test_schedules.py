@@ -1,0 +1,50 @@
+import math
+import pickle
+
+import pytest
+
+from lexalm import schedules as S
+
+
+def test_values():
+    assert S.Constant(15)(7) == 15.0
+    assert S.Harmonic(5)(0) == 5.0 and S.Harmonic(5)(4) == 1.0
+    assert S.Polynomial(15, 2)(2) == 135.0
+    assert math.isclose(S.Geometric(1.0, 2.0)(10), 1024.0)
+    assert S.Geometric(1.0, 2.0, cap=100.0)(10) == 100.0
+    assert S.Geometric(1.0, 2.0)(5000) == math.inf  # no OverflowError
+    assert math.isclose(S.Geometric(1.0, 0.5, cap=0.1)(10), 0.1)
+
+
+def test_schedules_pickle():
+    for s in (S.Constant(1.0), S.Harmonic(5.0), S.Polynomial(15.0, 1), S.Geometric(1.0, 2.0, 1e4)):
+        assert pickle.loads(pickle.dumps(s)) == s
+
+
+def test_defaults_follow_the_paper_and_generalize():
+    (one,) = S.default_schedules(1)
+    assert one(0) == one(100) == 15.0
+    high, low = S.default_schedules(2)
+    assert [high(i) for i in range(3)] == [15.0] * 3 and [low(i) for i in range(3)] == [5.0, 2.5, 5 / 3]
+    sch = S.default_schedules(4)
+    for i in (0, 9, 99):
+        assert [s(i) for s in sch] == [15 * (i + 1) ** 2, 15 * (i + 1), 15.0, 5 / (i + 1)]
+    assert S.check_hierarchy([[("a", s)] for s in sch]) == []
+
+
+def test_evaluate_rejects_bad_values():
+    with pytest.raises(ValueError, match=r"block 'x'.*-1.*i=3"):
+        S.evaluate(lambda i: -1.0, 3, "x")
+    with pytest.raises(ValueError, match="positive and finite"):
+        S.evaluate(lambda i: float("nan"), 0, "x")
+
+
+def test_check_hierarchy_flags_what_theory_forbids():
+    summable = S.check_hierarchy([[("a", S.Constant(15))], [("b", lambda i: 10 / (i + 1) ** 2)]])
+    assert any("bounded" in m and "'b'" in m for m in summable)
+    capped = S.check_hierarchy([[("a", S.Geometric(1.0, 1.5, cap=1e4))], [("b", S.Constant(5))]])
+    assert any("not falling" in m for m in capped)
+    equal = S.check_hierarchy([[("a", S.Constant(15))], [("b", S.Constant(15))]])
+    assert any("not falling" in m for m in equal)
+    slow = S.check_hierarchy([[("a", lambda i: 15 * math.log(i + 2))], [("b", S.Constant(5))]])
+    assert slow == []
