@@ -7,8 +7,12 @@ $(PY):
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q $(TORCH)
 
-.PHONY: demo test lint convergence
-demo: $(PY)
+.PHONY: demo quickstart test lint convergence
+demo: $(PY)  # the main job: the toy-car comparison, quick preset (about 5 minutes on 2 CPU cores)
+	$(PY) -m pip install -q -e ".[examples]"
+	$(PY) -m examples.toy_car --preset quick --out toy_car_results
+
+quickstart: $(PY)
 	$(PY) -m pip install -q -e .
 	$(PY) examples/quickstart.py
 

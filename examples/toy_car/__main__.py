@@ -1,0 +1,119 @@
+"""The three-method comparison: ``python -m examples.toy_car [--preset quick|paper] [--seed 0] [--out DIR]``.
+
+Builds or loads the dataset, trains hierarchical / acceleration-only / flat
+through lexalm.HierarchicalALM, evaluates them and the expert on the same 2000
+closed-loop rollouts, prints Table I, writes results.json and the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from . import figures
+from .config import preset
+from .dataset import load_or_generate
+from .evaluate import metrics, required_deceleration, rollout
+from .expert import Expert
+from .train import METHODS, Data, train
+
+COLUMNS = {"expert": "Expert Controller", "hierarchical": "Hierarchical IALM",
+           "acc_only": "Only Total Acceleration Constraint", "flat": "Both Constraints at Same Level"}  # fmt: skip
+
+
+def table(results: dict) -> str:
+    names = [m for m in COLUMNS if m in results["methods"]]
+    head = "| Method | " + " | ".join(COLUMNS[m] for m in names) + " |"
+    rule = "|---" * (len(names) + 1) + "|"
+    rate = "| Collision Rate (%) | " + " | ".join(
+        f"{100 * results['methods'][m]['collision_rate']:.1f}%" for m in names
+    )
+    ci = "| 95% Wilson interval | " + " | ".join(
+        "{:.1f}–{:.1f}".format(*(100 * x for x in results["methods"][m]["collision_ci95"])) for m in names
+    )
+    return "\n".join([head, rule, rate + " |", ci + " |"])
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m examples.toy_car", description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", type=Path, default=Path("toy_car_results"))
+    ap.add_argument("--resume", action="store_true", help="continue from the per-outer-iteration checkpoints")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small networks)")
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--flat-normalization", choices=["per_row", "per_block"], default=None)
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    cfg = preset(args.preset)
+    if args.flat_normalization:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, flat_normalization=args.flat_normalization))
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+
+    demos = load_or_generate(cfg, out / f"dataset-{args.preset}-seed{args.seed}", cfg.demos, args.seed, log)
+    held = load_or_generate(cfg, out / f"heldout-{args.preset}-seed{args.seed}", cfg.heldout_demos,
+                            args.seed + 10_000, log)  # fmt: skip
+    data = Data.build(demos.to(args.device))
+    elapsed = time.perf_counter() - t0
+    log(f"dataset: {data.n} steps, {data.ped_rows.numel()} with the pedestrian visible ({elapsed:.1f}s)")
+
+    eval_seed = args.seed + 20_000  # the same initial conditions and events for every method
+    rollouts = {"expert": rollout(Expert(cfg.expert, cfg.env, seed=eval_seed + 1, device=args.device), cfg,
+                                  eval_seed)}  # fmt: skip
+    results = {
+        "preset": args.preset,
+        "seed": args.seed,
+        "rollouts": cfg.rollouts,
+        "event_probability": cfg.env.event_probability,
+        "trigger_distance": cfg.env.trigger_distance,
+        "flat_normalization": cfg.train.flat_normalization,
+        "threads": args.threads,
+        "methods": {"expert": metrics(rollouts["expert"], cfg)},
+    }
+    req = required_deceleration(rollouts["expert"])
+    results["required_deceleration"] = {
+        "share_above_a_max": float((req > cfg.constraints.a_max).float().mean()),
+        "quantiles_10_50_90": torch.quantile(req, torch.tensor([0.1, 0.5, 0.9])).tolist() if req.numel() else [],
+    }
+    histories = {}
+    for method in args.methods:
+        policy, alm, hist = train(method, data, cfg, args.seed, ckpt=out / f"ckpt-{method}-seed{args.seed}.pt",
+                                  resume=args.resume, progress=not args.no_progress)  # fmt: skip
+        policy.eval()
+        ro = rollout(policy.act, cfg, eval_seed)
+        rollouts[method] = ro
+        m = metrics(ro, cfg)
+        with torch.no_grad():
+            target = (held.get("action") - policy.mean) / policy.std
+            m["bc_mse"] = float((policy.standardized(held.get("observation")) - target).square().mean())
+        m["report"] = alm.report().to_dict()
+        results["methods"][method] = m
+        histories[method] = hist
+        log(f"{method}: collision {100 * m['collision_rate']:.1f}% ({time.perf_counter() - t0:.0f}s)\n{alm.report()}")
+    results["history"] = histories
+    results["seconds"] = time.perf_counter() - t0
+
+    print(table(results))
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    if "hierarchical" in rollouts:
+        figures.environment(rollouts["expert"], rollouts["hierarchical"], demos, cfg, out / "fig1_environment.png")
+    figures.acceleration_histograms(rollouts, cfg, out / "fig2_total_acceleration.png")
+    figures.control_histograms(rollouts, out / "fig3_controls.png")
+    log(f"results and figures in {out} ({time.perf_counter() - t0:.0f}s)")
+    return results
+
+
+if __name__ == "__main__":
+    main()

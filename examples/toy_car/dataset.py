@@ -1,0 +1,102 @@
+"""Expert demonstrations in torchrl's TED layout, cached on disk with tensordict memmap.
+
+The dataset is a flat TensorDict (one row per step, ``is_init`` marking
+trajectory starts, the step's successor under ``next``), written with
+``memmap_`` to ``data/`` beside ``dataset.json``: the generating parameters, the seed, the
+library versions and a SHA-256 of every file. A cache whose parameters differ,
+or whose files are missing, truncated or corrupt, is never used: it is
+regenerated, with a message saying why.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import tensordict
+import torch
+import torchrl
+from tensordict import TensorDict
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
+from torchrl.data.replay_buffers import ImmutableDatasetWriter, RandomSampler
+
+import lexalm
+
+from .config import Config
+from .env import ToyCarEnv
+from .expert import Expert
+
+KEYS = ("observation", "state", "action", "d_ped", "ped_visible", "progress", "lateral", "step_count", "collided")
+NEXT_KEYS = ("observation", "state", "done", "terminated", "truncated", "reward", "collided", "ped_visible")
+FORMAT = 1
+
+
+def generate(cfg: Config, n: int, seed: int) -> TensorDict:
+    """Roll the expert out ``n`` times for ``demo_time`` seconds; returns the flat TED tensordict."""
+    steps = round(cfg.demo_time / cfg.env.dt)
+    env = ToyCarEnv(cfg.env, batch_size=n, max_steps=steps, seed=seed)
+    with torch.no_grad():
+        ro = env.rollout(steps, policy=Expert(cfg.expert, cfg.env, seed=seed + 1), break_when_any_done=False)
+    td = ro.select(*KEYS, *(("next", k) for k in NEXT_KEYS))
+    td.set("is_init", td.get("step_count") == 0)
+    td.set("traj_id", torch.arange(n).unsqueeze(1).expand(n, steps).unsqueeze(-1).clone())
+    return td.reshape(-1).contiguous()
+
+
+def parameters(cfg: Config, n: int, seed: int) -> dict:
+    return {"format": FORMAT, "n": n, "seed": seed, "demo_time": cfg.demo_time, "env": cfg.to_dict()["env"],
+            "expert": cfg.to_dict()["expert"]}  # fmt: skip
+
+
+def _digest(root: Path) -> dict[str, str]:
+    out = {}
+    for f in sorted(p for p in (root / "data").rglob("*") if p.is_file()):
+        out[str(f.relative_to(root))] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return out
+
+
+def _why_unusable(root: Path, params: dict) -> str | None:
+    meta_file = root / "dataset.json"
+    if not meta_file.exists():
+        return "no dataset.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+    except json.JSONDecodeError:
+        return "dataset.json is not valid JSON"
+    if meta.get("parameters") != json.loads(json.dumps(params)):
+        return "it was generated with other parameters"
+    if _digest(root) != meta.get("sha256"):
+        return "its files are missing, truncated or corrupt (checksums differ)"
+    return None
+
+
+def load_or_generate(cfg: Config, root: Path, n: int, seed: int, log=print) -> TensorDict:
+    """The cached dataset at ``root`` if it is intact and matches; else a fresh one (written there)."""
+    params = parameters(cfg, n, seed)
+    root = Path(root)
+    if root.exists():
+        why = _why_unusable(root, params)
+        if why is None:
+            return TensorDict.load_memmap(root / "data")
+        log(f"dataset cache {root} not used: {why}; regenerating")
+        shutil.rmtree(root)
+    td = generate(cfg, n, seed)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = root.with_name(root.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    td.memmap_(tmp / "data")
+    versions = {"torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
+                "lexalm": lexalm.__version__}  # fmt: skip
+    meta = {"parameters": params, "versions": versions, "sha256": _digest(tmp), "rows": td.shape[0]}
+    (tmp / "dataset.json").write_text(json.dumps(meta, indent=1))
+    tmp.rename(root)
+    return TensorDict.load_memmap(root / "data")
+
+
+def replay_buffer(td: TensorDict, batch_size: int) -> TensorDictReplayBuffer:
+    """A uniform sampler over the immutable dataset; samples carry their row numbers under ``index``."""
+    return TensorDictReplayBuffer(
+        storage=TensorStorage(td), sampler=RandomSampler(), writer=ImmutableDatasetWriter(), batch_size=batch_size
+    )

@@ -1,0 +1,194 @@
+"""Behaviour cloning through lexalm.HierarchicalALM: the three methods, with checkpoints and resume.
+
+Each inner step draws a uniform minibatch (``batch`` rows: the BC loss and block
+A's rows) and, for methods with block B, a stratified minibatch of
+``ped_batch`` visible-pedestrian rows (B's rows): with B's rows only ~6% of
+the data, a uniform batch of 2000 carries ~120 of them and the top level's
+gradient is noisy. After each inner loop every multiplier is updated on the
+full dataset, in chunks, as one outer iteration.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from tqdm.auto import tqdm
+
+from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules
+
+from .config import Config
+from .constraints import braking_residual, total_acc_residual
+from .dataset import replay_buffer
+from .env import OBS_DIM
+
+METHODS = ("hierarchical", "acc_only", "flat")
+
+
+def mlp(hidden: tuple[int, ...]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    width = OBS_DIM
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.Tanh()]
+        width = h
+    layers.append(nn.Linear(width, 2))
+    return nn.Sequential(*layers)
+
+
+class Policy(nn.Module):
+    """observation -> (a, tau): the MLP predicts standardized actions."""
+
+    def __init__(self, hidden: tuple[int, ...], mean: torch.Tensor, std: torch.Tensor) -> None:
+        super().__init__()
+        self.net = mlp(hidden)
+        self.register_buffer("mean", mean.clone())
+        self.register_buffer("std", std.clone())
+
+    def standardized(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs) * self.std + self.mean
+
+    def act(self, td: TensorDict) -> TensorDict:
+        with torch.no_grad():
+            td.set("action", self(td.get("observation")))
+        return td
+
+
+@dataclass
+class Data:
+    """The training set and what the constraints need of it."""
+
+    td: TensorDict
+    ped_rows: torch.Tensor  # dataset rows of B's rows (visible pedestrian), in B-row order
+
+    @property
+    def n(self) -> int:
+        return self.td.shape[0]
+
+    @classmethod
+    def build(cls, td: TensorDict) -> Data:
+        return cls(td, td.get("ped_visible").squeeze(-1).nonzero().squeeze(-1))
+
+
+def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
+    n_a, n_b = data.n, data.ped_rows.numel()
+    harmonic = schedules.Harmonic(5.0)
+    if method == "hierarchical":
+        return [
+            ConstraintBlock("pedestrian", cones.Nonpositive(), priority=0, penalty=15.0, shape=(n_b,)),
+            ConstraintBlock("total_acc", cones.Nonpositive(), priority=1, penalty=harmonic, shape=(n_a,)),
+        ]
+    if method == "acc_only":
+        return [ConstraintBlock("total_acc", cones.Nonpositive(), priority=0, penalty=harmonic, shape=(n_a,))]
+    if method == "flat":
+        # Under "mean" a row of a block weighs penalty / rows. "per_row" gives A and B rows the
+        # same weight (the paper's "treated equally", its sum form up to a global 1/N_A);
+        # "per_block" gives each block the same total weight.
+        scale = n_b / n_a if cfg.train.flat_normalization == "per_row" else 1.0
+        return [
+            ConstraintBlock("pedestrian", cones.Nonpositive(), priority=0, penalty=15.0 * scale, shape=(n_b,)),
+            ConstraintBlock("total_acc", cones.Nonpositive(), priority=0, penalty=15.0, shape=(n_a,)),
+        ]
+    raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+
+
+def residuals(policy: Policy, batch: TensorDict, cfg: Config) -> tuple[torch.Tensor, dict]:
+    """Standardized predictions of ``batch`` and block A's residual rows."""
+    pred_std = policy.standardized(batch.get("observation"))
+    pred = pred_std * policy.std + policy.mean
+    v = batch.get("state")[..., 3]
+    return pred_std, {"total_acc": total_acc_residual(pred, v, cfg.env.wheelbase, cfg.constraints)}
+
+
+def b_rows(policy: Policy, batch: TensorDict, cfg: Config) -> torch.Tensor:
+    pred = policy(batch.get("observation"))
+    return braking_residual(pred, batch.get("state")[..., 3], batch.get("d_ped").squeeze(-1), cfg.constraints)
+
+
+def outer_update(alm: HierarchicalALM, policy: Policy, data: Data, cfg: Config, chunk: int = 65536) -> None:
+    """All multipliers at the current policy, over the whole dataset, chunk by chunk, as one outer iteration."""
+    names = {b.name for b in alm.blocks}
+    with torch.no_grad(), alm.outer_update() as upd:
+        for start in range(0, data.n, chunk):
+            rows = torch.arange(start, min(start + chunk, data.n))
+            _, res = residuals(policy, data.td[rows], cfg)
+            upd.add({"total_acc": (res["total_acc"], rows)})
+        if "pedestrian" in names:
+            for start in range(0, data.ped_rows.numel(), chunk):
+                idx = torch.arange(start, min(start + chunk, data.ped_rows.numel()))
+                upd.add({"pedestrian": (b_rows(policy, data.td[data.ped_rows[idx]], cfg), idx)})
+
+
+def atomic_save(obj: object, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train(
+    method: str,
+    data: Data,
+    cfg: Config,
+    seed: int,
+    ckpt: Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> tuple[Policy, HierarchicalALM, list[dict]]:
+    """Train one method; returns the policy, its HierarchicalALM and the report of every outer iteration."""
+    tc = cfg.train
+    torch.manual_seed(seed)  # the same initial network for every method
+    act = data.td.get("action")
+    policy = Policy(tc.hidden, act.mean(0), act.std(0))
+    opt = torch.optim.Adam(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    alm = HierarchicalALM(opt, make_blocks(method, data, cfg), check_schedules=method != "flat")
+    with_b = any(b.name == "pedestrian" for b in alm.blocks)
+    # in-memory copies of what a step reads: indexing memmaps of every key costs more than the step
+    train_td = data.td.select("observation", "state", "action", "d_ped").clone()
+    uniform = replay_buffer(train_td, tc.batch)
+    ped = replay_buffer(train_td[data.ped_rows], tc.ped_batch) if with_b else None
+    history: list[dict] = []
+    if resume and ckpt is not None and ckpt.exists():
+        state = torch.load(ckpt, weights_only=True)
+        policy.load_state_dict(state["policy"])
+        alm.load_state_dict(state["alm"])
+        torch.set_rng_state(state["rng"])
+        history = [dict(h) for h in state["history"]]
+    bar = tqdm(total=tc.outer * tc.inner, initial=alm.outer_iteration * tc.inner, desc=method, disable=not progress,
+               dynamic_ncols=True)  # fmt: skip
+    while alm.outer_iteration < tc.outer:
+        for k in range(tc.inner):
+            # cosine from lr to lr * inner_lr_final over each inner loop: the inner solve's error shrinks
+            factor = tc.inner_lr_final + (1 - tc.inner_lr_final) * 0.5 * (1 + math.cos(math.pi * k / tc.inner))
+            for group in alm.param_groups:
+                group["lr"] = tc.lr * factor
+            batch = uniform.sample()
+            pred_std, res = residuals(policy, batch, cfg)
+            target = (batch.get("action") - policy.mean) / policy.std
+            bc = (pred_std - target).square().mean()
+            given = {"total_acc": (res["total_acc"], batch.get("index"))}
+            if with_b:
+                pb = ped.sample()
+                given["pedestrian"] = (b_rows(policy, pb, cfg), pb.get("index"))
+            lagrangian = alm.lagrangian(bc, given)
+            alm.zero_grad()
+            lagrangian.backward()
+            alm.step()
+            bar.update()
+        outer_update(alm, policy, data, cfg)
+        rep = alm.report().to_dict()
+        rep["bc_mse_train"] = float(bc.detach())
+        history.append(rep)
+        bar.set_postfix(outer=alm.outer_iteration, bc=f"{rep['bc_mse_train']:.3f}", **{
+            k.split("/")[1] + "_max": f"{v:.3f}" for k, v in rep.items() if k.endswith("violation_max")})  # fmt: skip
+        if ckpt is not None:
+            atomic_save({"policy": policy.state_dict(), "alm": alm.state_dict(), "rng": torch.get_rng_state(),
+                         "history": history}, ckpt)  # fmt: skip
+    bar.close()
+    return policy, alm, history

@@ -1,0 +1,61 @@
+import dataclasses
+import json
+
+import torch
+
+from examples.toy_car.__main__ import main
+from examples.toy_car.config import preset
+from examples.toy_car.dataset import load_or_generate
+from examples.toy_car.train import METHODS, Data, make_blocks, train
+
+TINY = preset("tiny")
+
+
+def test_resume_equals_an_uninterrupted_run(tmp_path):
+    data = Data.build(load_or_generate(TINY, tmp_path / "ds", TINY.demos, seed=0))
+    full, alm_full, _ = train("hierarchical", data, TINY, seed=0, progress=False)
+    ckpt = tmp_path / "ckpt.pt"
+    short = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, outer=1))
+    train("hierarchical", data, short, seed=0, ckpt=ckpt, progress=False)  # "interrupted" after one outer iteration
+    assert torch.load(ckpt, weights_only=True)["alm"]["outer_iteration"] == 1
+    resumed, alm_res, hist = train("hierarchical", data, TINY, seed=0, ckpt=ckpt, resume=True, progress=False)
+    for p, q in zip(full.parameters(), resumed.parameters()):
+        assert torch.equal(p, q)
+    for name in ("pedestrian", "total_acc"):
+        assert torch.equal(alm_full.multipliers(name), alm_res.multipliers(name))
+    assert len(hist) == TINY.train.outer
+    assert not (tmp_path / "ckpt.pt.tmp").exists()
+
+
+def test_blocks_per_method(tmp_path):
+    data = Data.build(load_or_generate(TINY, tmp_path / "ds", TINY.demos, seed=0))
+    n_a, n_b = data.n, data.ped_rows.numel()
+    hier = {b.name: b for b in make_blocks("hierarchical", data, TINY)}
+    assert hier["pedestrian"].priority < hier["total_acc"].priority
+    assert [b.name for b in make_blocks("acc_only", data, TINY)] == ["total_acc"]
+    flat = {b.name: b for b in make_blocks("flat", data, TINY)}
+    assert flat["pedestrian"].priority == flat["total_acc"].priority
+    # per-row normalization: under "mean" a row weighs penalty / rows, equal for both blocks
+    assert abs(flat["pedestrian"].penalty(0) / n_b - flat["total_acc"].penalty(0) / n_a) < 1e-12
+    assert set(METHODS) == {"hierarchical", "acc_only", "flat"}
+
+
+def test_cli_end_to_end_tiny(tmp_path, capsys):
+    results = main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress"])
+    out = capsys.readouterr().out
+    assert "| Collision Rate (%) |" in out and "Hierarchical IALM" in out
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["preset"] == "tiny" and saved["rollouts"] == TINY.rollouts
+    for m in ("expert", "hierarchical", "acc_only", "flat"):
+        r = saved["methods"][m]
+        assert 0 <= r["collision_rate"] <= 1 and r["collision_ci95"][0] <= r["collision_rate"] <= r["collision_ci95"][1]
+        for key in ("collision_rate_event", "events", "acc_violation_step_share", "acc_excess_mean",
+                    "acc_excess_max", "offroad_rate"):  # fmt: skip
+            assert key in r
+    assert "bc_mse" in saved["methods"]["hierarchical"] and "report" in saved["methods"]["flat"]
+    for fig in ("fig1_environment.png", "fig2_total_acceleration.png", "fig3_controls.png"):
+        assert (tmp_path / fig).stat().st_size > 10_000
+    assert results["methods"].keys() == saved["methods"].keys()
+    # a second run with --resume reuses the dataset cache and the finished checkpoints
+    again = main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--resume"])
+    assert again["methods"]["hierarchical"]["collision_rate"] == saved["methods"]["hierarchical"]["collision_rate"]
