@@ -223,7 +223,14 @@ class HierarchicalALM(Optimizer):
 
     # ------------------------------------------------------------------ the algorithm
     def lagrangian(self, objective: Tensor, residuals: Mapping[str, Residual]) -> Tensor:
-        r"""The augmented Lagrangian :math:`f + \sum_b \tfrac{\gamma_b}{2}\lVert d_b\rVert^2` (differentiable).
+        r"""The augmented Lagrangian, differentiable in the residuals.
+
+        .. math::
+            f + \sum_b \Bigl(\tfrac{\gamma_b}{2}\lVert d_b\rVert^2 - \tfrac{1}{2\gamma_b}\lVert\lambda_b\rVert^2\Bigr),
+            \qquad d_b = z_b - P_{\mathcal K_b}(z_b),\; z_b = C_b - \lambda_b/\gamma_b,
+
+        each block's term averaged over its rows under ``"mean"`` (see
+        :func:`lexalm.functional.penalty_term`).
 
         Args:
             objective: The loss :math:`f(u)`, a scalar tensor.

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from . import figures
-from .config import preset
+from .config import TrainConfig, preset
 from .dataset import load_or_generate
 from .evaluate import metrics, required_deceleration, rollout
 from .expert import Expert
@@ -40,6 +40,22 @@ def table(results: dict) -> str:
     return "\n".join([head, rule, rate + " |", ci + " |"])
 
 
+def override(train_cfg: TrainConfig, items: list[str]) -> TrainConfig:
+    """Apply ``FIELD=VALUE`` overrides to the training config (values parsed as the field's type)."""
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    changes = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
+        current = getattr(train_cfg, name)
+        if isinstance(current, tuple):
+            changes[name] = tuple(int(v) for v in value.split(","))
+        else:
+            changes[name] = type(current)(value)
+    return dataclasses.replace(train_cfg, **changes)
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m examples.toy_car", description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"])
@@ -49,14 +65,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--resume", action="store_true", help="continue from the per-outer-iteration checkpoints")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small networks)")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    ap.add_argument("--flat-normalization", choices=["per_row", "per_block"], default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a training parameter, e.g. --set inner=500")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
     cfg = preset(args.preset)
-    if args.flat_normalization:
-        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, flat_normalization=args.flat_normalization))
+    cfg = dataclasses.replace(cfg, train=override(cfg.train, args.set))
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -64,21 +80,21 @@ def main(argv: list[str] | None = None) -> dict:
 
     demos = load_or_generate(cfg, out / f"dataset-{args.preset}-seed{args.seed}", cfg.demos, args.seed, log)
     held = load_or_generate(cfg, out / f"heldout-{args.preset}-seed{args.seed}", cfg.heldout_demos,
-                            args.seed + 10_000, log)  # fmt: skip
+                            args.seed + 10_000, log).to(args.device)  # fmt: skip
     data = Data.build(demos.to(args.device))
     elapsed = time.perf_counter() - t0
     log(f"dataset: {data.n} steps, {data.ped_rows.numel()} with the pedestrian visible ({elapsed:.1f}s)")
 
     eval_seed = args.seed + 20_000  # the same initial conditions and events for every method
-    rollouts = {"expert": rollout(Expert(cfg.expert, cfg.env, seed=eval_seed + 1, device=args.device), cfg,
-                                  eval_seed)}  # fmt: skip
+    expert = Expert(cfg.expert, cfg.env, seed=eval_seed + 1, device=args.device)
+    rollouts = {"expert": rollout(expert, cfg, eval_seed, device=args.device)}
     results = {
         "preset": args.preset,
         "seed": args.seed,
         "rollouts": cfg.rollouts,
         "event_probability": cfg.env.event_probability,
         "trigger_distance": cfg.env.trigger_distance,
-        "flat_normalization": cfg.train.flat_normalization,
+        "train": dataclasses.asdict(cfg.train),
         "threads": args.threads,
         "methods": {"expert": metrics(rollouts["expert"], cfg)},
     }
@@ -92,7 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
         policy, alm, hist = train(method, data, cfg, args.seed, ckpt=out / f"ckpt-{method}-seed{args.seed}.pt",
                                   resume=args.resume, progress=not args.no_progress)  # fmt: skip
         policy.eval()
-        ro = rollout(policy.act, cfg, eval_seed)
+        ro = rollout(policy.act, cfg, eval_seed, device=args.device)
         rollouts[method] = ro
         m = metrics(ro, cfg)
         with torch.no_grad():

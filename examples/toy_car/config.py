@@ -69,6 +69,8 @@ class TrainConfig:
     lr: float = 1e-3  # Adam; the paper names neither optimizer nor learning rate
     weight_decay: float = 1e-7  # paper
     ped_batch: int = 256  # visible-pedestrian rows drawn per step for block B (stratified), see README
+    # B's rows per step: "in_batch" (the visible rows of the uniform batch) or "stratified" (ped_batch of their own)
+    ped_sampling: str = "in_batch"
     inner_lr_final: float = 0.1  # lr factor at the end of each inner loop (cosine from 1); see README
     flat_normalization: str = "per_row"  # "per_row": A and B rows weigh the same (paper: "treated equally")
 

@@ -95,8 +95,11 @@ def load_or_generate(cfg: Config, root: Path, n: int, seed: int, log=print) -> T
     return TensorDict.load_memmap(root / "data")
 
 
-def replay_buffer(td: TensorDict, batch_size: int) -> TensorDictReplayBuffer:
+def replay_buffer(td: TensorDict, batch_size: int, device: torch.device | str = "cpu") -> TensorDictReplayBuffer:
     """A uniform sampler over the immutable dataset; samples carry their row numbers under ``index``."""
     return TensorDictReplayBuffer(
-        storage=TensorStorage(td), sampler=RandomSampler(), writer=ImmutableDatasetWriter(), batch_size=batch_size
+        storage=TensorStorage(td, device=device),
+        sampler=RandomSampler(),
+        writer=ImmutableDatasetWriter(),
+        batch_size=batch_size,
     )

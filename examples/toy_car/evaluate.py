@@ -22,10 +22,12 @@ def wilson(k: int, n: int, z: float = 1.959964) -> list[float]:
     return [max(0.0, centre - half), min(1.0, centre + half)]
 
 
-def rollout(policy: Callable[[TensorDict], TensorDict], cfg: Config, seed: int, n: int | None = None) -> TensorDict:
+def rollout(
+    policy: Callable[[TensorDict], TensorDict], cfg: Config, seed: int, n: int | None = None, device: str = "cpu"
+) -> TensorDict:
     """``n`` (default ``cfg.rollouts``) closed-loop rollouts of ``eval_time``; the env is seeded with ``seed``."""
     steps = round(cfg.eval_time / cfg.env.dt)
-    env = ToyCarEnv(cfg.env, batch_size=n or cfg.rollouts, max_steps=steps, seed=seed)
+    env = ToyCarEnv(cfg.env, batch_size=n or cfg.rollouts, max_steps=steps, device=device, seed=seed)
     with torch.no_grad():
         return env.rollout(steps, policy=policy, break_when_any_done=False)
 

@@ -1,11 +1,13 @@
 """Behaviour cloning through lexalm.HierarchicalALM: the three methods, with checkpoints and resume.
 
-Each inner step draws a uniform minibatch (``batch`` rows: the BC loss and block
-A's rows) and, for methods with block B, a stratified minibatch of
-``ped_batch`` visible-pedestrian rows (B's rows): with B's rows only ~6% of
-the data, a uniform batch of 2000 carries ~120 of them and the top level's
-gradient is noisy. After each inner loop every multiplier is updated on the
-full dataset, in chunks, as one outer iteration.
+Each inner step draws a uniform minibatch of ``batch`` rows: the BC loss, block
+A's rows, and (``ped_sampling="in_batch"``, the default) block B's rows are
+its visible-pedestrian rows, so the two blocks' opposing pulls act on the same
+samples. ``ped_sampling="stratified"`` draws B's rows as a batch of their own
+(``ped_batch`` rows) instead; the README compares the two. The learning rate
+follows a cosine from ``lr`` to ``lr * inner_lr_final`` within every inner loop,
+so that each inner solve ends with small steps. After each inner loop every
+multiplier is updated on the full dataset, in chunks, as one outer iteration.
 """
 
 from __future__ import annotations
@@ -117,12 +119,12 @@ def outer_update(alm: HierarchicalALM, policy: Policy, data: Data, cfg: Config, 
     names = {b.name for b in alm.blocks}
     with torch.no_grad(), alm.outer_update() as upd:
         for start in range(0, data.n, chunk):
-            rows = torch.arange(start, min(start + chunk, data.n))
+            rows = torch.arange(start, min(start + chunk, data.n), device=data.td.device)
             _, res = residuals(policy, data.td[rows], cfg)
             upd.add({"total_acc": (res["total_acc"], rows)})
         if "pedestrian" in names:
             for start in range(0, data.ped_rows.numel(), chunk):
-                idx = torch.arange(start, min(start + chunk, data.ped_rows.numel()))
+                idx = torch.arange(start, min(start + chunk, data.ped_rows.numel()), device=data.td.device)
                 upd.add({"pedestrian": (b_rows(policy, data.td[data.ped_rows[idx]], cfg), idx)})
 
 
@@ -145,20 +147,26 @@ def train(
     tc = cfg.train
     torch.manual_seed(seed)  # the same initial network for every method
     act = data.td.get("action")
-    policy = Policy(tc.hidden, act.mean(0), act.std(0))
+    device = act.device
+    policy = Policy(tc.hidden, act.mean(0), act.std(0)).to(device)
     opt = torch.optim.Adam(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     alm = HierarchicalALM(opt, make_blocks(method, data, cfg), check_schedules=method != "flat")
     with_b = any(b.name == "pedestrian" for b in alm.blocks)
     # in-memory copies of what a step reads: indexing memmaps of every key costs more than the step
     train_td = data.td.select("observation", "state", "action", "d_ped").clone()
-    uniform = replay_buffer(train_td, tc.batch)
-    ped = replay_buffer(train_td[data.ped_rows], tc.ped_batch) if with_b else None
+    uniform = replay_buffer(train_td, tc.batch, device)
+    if tc.ped_sampling not in ("in_batch", "stratified"):
+        raise ValueError(f"ped_sampling must be 'in_batch' or 'stratified', got {tc.ped_sampling!r}")
+    stratified = with_b and tc.ped_sampling == "stratified"
+    ped = replay_buffer(train_td[data.ped_rows], tc.ped_batch, device) if stratified else None
+    b_row_of = torch.full((data.n,), -1, dtype=torch.long, device=device)
+    b_row_of[data.ped_rows] = torch.arange(data.ped_rows.numel(), device=device)
     history: list[dict] = []
     if resume and ckpt is not None and ckpt.exists():
-        state = torch.load(ckpt, weights_only=True)
+        state = torch.load(ckpt, weights_only=True, map_location=device)
         policy.load_state_dict(state["policy"])
         alm.load_state_dict(state["alm"])
-        torch.set_rng_state(state["rng"])
+        torch.set_rng_state(state["rng"].cpu())
         history = [dict(h) for h in state["history"]]
     bar = tqdm(total=tc.outer * tc.inner, initial=alm.outer_iteration * tc.inner, desc=method, disable=not progress,
                dynamic_ncols=True)  # fmt: skip
@@ -169,13 +177,21 @@ def train(
             for group in alm.param_groups:
                 group["lr"] = tc.lr * factor
             batch = uniform.sample()
+            index = batch.get("index").to(device)
             pred_std, res = residuals(policy, batch, cfg)
             target = (batch.get("action") - policy.mean) / policy.std
             bc = (pred_std - target).square().mean()
-            given = {"total_acc": (res["total_acc"], batch.get("index"))}
-            if with_b:
+            given = {"total_acc": (res["total_acc"], index)}
+            if with_b and tc.ped_sampling == "in_batch":
+                b_index = b_row_of[index]
+                vis = b_index >= 0
+                pred = pred_std[vis] * policy.std + policy.mean
+                sub = batch[vis]
+                given["pedestrian"] = (braking_residual(pred, sub.get("state")[..., 3], sub.get("d_ped").squeeze(-1),
+                                                        cfg.constraints), b_index[vis])  # fmt: skip
+            elif with_b:
                 pb = ped.sample()
-                given["pedestrian"] = (b_rows(policy, pb, cfg), pb.get("index"))
+                given["pedestrian"] = (b_rows(policy, pb, cfg), pb.get("index").to(device))
             lagrangian = alm.lagrangian(bc, given)
             alm.zero_grad()
             lagrangian.backward()

@@ -59,3 +59,17 @@ def test_cli_end_to_end_tiny(tmp_path, capsys):
     # a second run with --resume reuses the dataset cache and the finished checkpoints
     again = main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--resume"])
     assert again["methods"]["hierarchical"]["collision_rate"] == saved["methods"]["hierarchical"]["collision_rate"]
+
+
+def test_summarize_reads_results(tmp_path, capsys):
+    from examples.toy_car.summarize import main as summarize
+
+    run = {"seed": 3, "seconds": 12.0, "methods": {}}
+    for m, rate in (("expert", 0.18), ("hierarchical", 0.0), ("acc_only", 0.3), ("flat", 0.1)):
+        run["methods"][m] = {"collision_rate": rate, "collision_rate_event": rate * 2, "events": 600,
+                             "acc_violation_step_share": 0.01, "acc_excess_mean": 0.1, "acc_excess_max": 0.2,
+                             "offroad_rate": 0.0}  # fmt: skip
+    (tmp_path / "r.json").write_text(json.dumps(run))
+    summarize([str(tmp_path / "r.json")])
+    out = capsys.readouterr().out
+    assert "| 3 | 18.0% | 0.0% | 30.0% | 10.0% | yes |" in out
