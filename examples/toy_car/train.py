@@ -54,8 +54,11 @@ class Policy(nn.Module):
     def standardized(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs)
 
+    def unscale(self, pred_std: torch.Tensor) -> torch.Tensor:
+        return pred_std * self.std + self.mean
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs) * self.std + self.mean
+        return self.unscale(self.net(obs))
 
     def act(self, td: TensorDict) -> TensorDict:
         with torch.no_grad():
@@ -101,31 +104,30 @@ def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
     raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
 
 
-def residuals(policy: Policy, batch: TensorDict, cfg: Config) -> tuple[torch.Tensor, dict]:
-    """Standardized predictions of ``batch`` and block A's residual rows."""
-    pred_std = policy.standardized(batch.get("observation"))
-    pred = pred_std * policy.std + policy.mean
-    v = batch.get("state")[..., 3]
-    return pred_std, {"total_acc": total_acc_residual(pred, v, cfg.env.wheelbase, cfg.constraints)}
+def a_residual(pred: torch.Tensor, batch: TensorDict, cfg: Config) -> torch.Tensor:
+    """Block A's rows at the (de-standardized) predictions ``pred`` of ``batch``."""
+    return total_acc_residual(pred, batch.get("state")[..., 3], cfg.env.wheelbase, cfg.constraints)
 
 
-def b_rows(policy: Policy, batch: TensorDict, cfg: Config) -> torch.Tensor:
-    pred = policy(batch.get("observation"))
+def b_residual(pred: torch.Tensor, batch: TensorDict, cfg: Config) -> torch.Tensor:
+    """Block B's rows at the predictions ``pred`` of (visible-pedestrian) ``batch``."""
     return braking_residual(pred, batch.get("state")[..., 3], batch.get("d_ped").squeeze(-1), cfg.constraints)
 
 
 def outer_update(alm: HierarchicalALM, policy: Policy, data: Data, cfg: Config, chunk: int = 65536) -> None:
     """All multipliers at the current policy, over the whole dataset, chunk by chunk, as one outer iteration."""
     names = {b.name for b in alm.blocks}
+    dev = data.td.device
     with torch.no_grad(), alm.outer_update() as upd:
         for start in range(0, data.n, chunk):
-            rows = torch.arange(start, min(start + chunk, data.n), device=data.td.device)
-            _, res = residuals(policy, data.td[rows], cfg)
-            upd.add({"total_acc": (res["total_acc"], rows)})
+            rows = torch.arange(start, min(start + chunk, data.n), device=dev)
+            part = data.td[rows]
+            upd.add({"total_acc": (a_residual(policy(part.get("observation")), part, cfg), rows)})
         if "pedestrian" in names:
             for start in range(0, data.ped_rows.numel(), chunk):
-                idx = torch.arange(start, min(start + chunk, data.ped_rows.numel()), device=data.td.device)
-                upd.add({"pedestrian": (b_rows(policy, data.td[data.ped_rows[idx]], cfg), idx)})
+                idx = torch.arange(start, min(start + chunk, data.ped_rows.numel()), device=dev)
+                part = data.td[data.ped_rows[idx]]
+                upd.add({"pedestrian": (b_residual(policy(part.get("observation")), part, cfg), idx)})
 
 
 def atomic_save(obj: object, path: Path) -> None:
@@ -178,20 +180,18 @@ def train(
                 group["lr"] = tc.lr * factor
             batch = uniform.sample()
             index = batch.get("index").to(device)
-            pred_std, res = residuals(policy, batch, cfg)
+            pred_std = policy.standardized(batch.get("observation"))
+            pred = policy.unscale(pred_std)
             target = (batch.get("action") - policy.mean) / policy.std
             bc = (pred_std - target).square().mean()
-            given = {"total_acc": (res["total_acc"], index)}
+            given = {"total_acc": (a_residual(pred, batch, cfg), index)}
             if with_b and tc.ped_sampling == "in_batch":
                 b_index = b_row_of[index]
                 vis = b_index >= 0
-                pred = pred_std[vis] * policy.std + policy.mean
-                sub = batch[vis]
-                given["pedestrian"] = (braking_residual(pred, sub.get("state")[..., 3], sub.get("d_ped").squeeze(-1),
-                                                        cfg.constraints), b_index[vis])  # fmt: skip
+                given["pedestrian"] = (b_residual(policy.unscale(pred_std[vis]), batch[vis], cfg), b_index[vis])
             elif with_b:
                 pb = ped.sample()
-                given["pedestrian"] = (b_rows(policy, pb, cfg), pb.get("index").to(device))
+                given["pedestrian"] = (b_residual(policy(pb.get("observation")), pb, cfg), pb.get("index").to(device))
             lagrangian = alm.lagrangian(bc, given)
             alm.zero_grad()
             lagrangian.backward()
