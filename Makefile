@@ -7,7 +7,7 @@ $(PY):
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q $(TORCH)
 
-.PHONY: demo quickstart test lint convergence
+.PHONY: demo quickstart test lint convergence docs
 demo: $(PY)  # the main job: the toy-car comparison, quick preset (about 5 minutes on 2 CPU cores)
 	$(PY) -m pip install -q -e ".[examples]"
 	$(PY) -m examples.toy_car --preset quick --out toy_car_results
@@ -28,3 +28,8 @@ lint: $(PY)
 convergence: $(PY)
 	$(PY) -m pip install -q -e ".[test]"
 	$(PY) examples/reference_cases.py
+
+docs: $(PY)  # html (tutorials executed) and doctest, failing on any warning
+	$(PY) -m pip install -q -e ".[docs]"
+	$(PY) -m sphinx -W --keep-going -b html docs/source docs/_build/html
+	$(PY) -m sphinx -W --keep-going -b doctest docs/source docs/_build/doctest

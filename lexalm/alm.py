@@ -34,7 +34,23 @@ FORMAT_VERSION = 1
 
 
 class ScheduleWarning(UserWarning):
-    """The penalty schedules contradict the conditions of the theory."""
+    r"""The penalty schedules contradict the conditions of the theory.
+
+    Raised as a warning (once per construction) by :class:`HierarchicalALM` when
+    :func:`lexalm.schedules.check_hierarchy` finds that :math:`\sum_i\gamma_i` looks
+    bounded on a block or that a ratio between successive levels is not falling.
+
+    Example:
+        >>> import warnings, torch
+        >>> from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
+        >>> x = torch.zeros(1, requires_grad=True)
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     _ = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ...         ConstraintBlock("a", cones.Zero(), priority=0, penalty=15.0),
+        ...         ConstraintBlock("b", cones.Zero(), priority=1, penalty=15.0)])
+        >>> [w.category is ScheduleWarning for w in caught]
+        [True]"""
 
 
 class HierarchicalALM(Optimizer):
@@ -453,7 +469,20 @@ class HierarchicalALM(Optimizer):
 
 
 class OuterUpdate:
-    """A staged outer update, committed as one outer iteration (see :meth:`HierarchicalALM.outer_update`)."""
+    """A staged outer update, committed as one outer iteration (see :meth:`HierarchicalALM.outer_update`).
+
+    Example:
+        >>> import torch
+        >>> from lexalm import ConstraintBlock, HierarchicalALM, cones
+        >>> x = torch.zeros(1, requires_grad=True)
+        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ...     ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")])
+        >>> with alm.outer_update() as update:
+        ...     update.add({"r": (torch.tensor([1.0, 2.0]), torch.tensor([0, 1]))})
+        ...     update.add({"r": (torch.tensor([3.0, -1.0]), torch.tensor([2, 3]))})
+        >>> alm.outer_iteration, alm.multipliers("r").tolist()
+        (1, [-1.0, -2.0, -3.0, -0.0])
+    """
 
     def __init__(self, alm: HierarchicalALM) -> None:
         self._alm = alm

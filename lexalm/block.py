@@ -36,6 +36,12 @@ class ConstraintBlock:
             of rows given; ``"sum"`` is the paper's formula as written.
         dtype: Dtype of the multiplier table (default: the default float dtype
             now). Lower-precision residuals are upcast to it.
+
+    Example:
+        >>> from lexalm import ConstraintBlock, cones, schedules
+        >>> b = ConstraintBlock("acc", cones.Nonpositive(), priority=1, penalty=schedules.Harmonic(5), shape=(320,))
+        >>> b.has_rows(b.shape), b.reduction
+        (True, 'mean')
     """
 
     name: str

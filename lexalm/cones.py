@@ -32,7 +32,12 @@ __all__ = ["Box", "Cone", "ConvexSet", "Nonnegative", "Nonpositive", "SecondOrde
 
 
 def row_norms(x: Tensor) -> Tensor:
-    """The 2-norm of each row of ``x`` over its trailing dims (shape ``(R, ...)`` to ``(R,)``)."""
+    """The 2-norm of each row of ``x`` over its trailing dims (shape ``(R, ...)`` to ``(R,)``).
+
+    Example:
+        >>> import torch
+        >>> row_norms(torch.tensor([[3.0, 4.0], [0.0, -2.0]])).tolist()
+        [5.0, 2.0]"""
     if x.ndim == 1:
         return x.abs()
     return torch.linalg.vector_norm(x, dim=tuple(range(1, x.ndim)))
@@ -93,7 +98,14 @@ class Cone(ConvexSet):
 
 
 class Zero(Cone):
-    r"""The zero cone :math:`\{0\}` (equality constraints :math:`c = 0`); its polar is the whole space."""
+    r"""The zero cone :math:`\{0\}` (equality constraints :math:`c = 0`); its polar is the whole space.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones
+        >>> cones.Zero().violation(torch.tensor([[3.0, 4.0]])).tolist()
+        [5.0]
+    """
 
     def project(self, z: Tensor) -> Tensor:
         return torch.zeros_like(z)
@@ -103,7 +115,15 @@ class Zero(Cone):
 
 
 class Nonpositive(Cone):
-    r"""The nonpositive orthant (:math:`c \le 0`); its polar is the nonnegative orthant."""
+    r"""The nonpositive orthant (:math:`c \le 0`); its polar is the nonnegative orthant.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones
+        >>> z = torch.tensor([-1.0, 2.0])
+        >>> cones.Nonpositive().project(z).tolist(), cones.Nonpositive().project_polar(z).tolist()
+        ([-1.0, 0.0], [0.0, 2.0])
+    """
 
     def project(self, z: Tensor) -> Tensor:
         return z.clamp(max=0)
@@ -113,7 +133,14 @@ class Nonpositive(Cone):
 
 
 class Nonnegative(Cone):
-    r"""The nonnegative orthant (:math:`c \ge 0`); its polar is the nonpositive orthant."""
+    r"""The nonnegative orthant (:math:`c \ge 0`); its polar is the nonpositive orthant.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones
+        >>> cones.Nonnegative().violation(torch.tensor([-3.0, 1.0])).tolist()
+        [3.0, 0.0]
+    """
 
     def project(self, z: Tensor) -> Tensor:
         return z.clamp(min=0)
@@ -138,6 +165,12 @@ class SecondOrder(Cone):
 
     A residual of shape ``(N, 1 + d)`` holds one cone per row; shape ``(1 + d,)``
     is a single cone with no row index. ``d >= 1``.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones
+        >>> cones.SecondOrder().project(torch.tensor([0.0, 3.0, 4.0])).tolist()
+        [2.5, 1.5, 2.0]
     """
 
     event_ndim = 1
@@ -167,6 +200,12 @@ class Box(ConvexSet):
         lower: Scalar or tensor broadcastable to the row's trailing shape
             (``-inf`` for no bound).
         upper: Likewise (``+inf`` for no bound).
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones
+        >>> cones.Box(-1.0, 1.0).project(torch.tensor([-3.0, 0.5, 2.0])).tolist()
+        [-1.0, 0.5, 1.0]
     """
 
     def __init__(self, lower: float | Tensor = -math.inf, upper: float | Tensor = math.inf) -> None:

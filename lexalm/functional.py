@@ -41,7 +41,14 @@ __all__ = [
 
 
 def displacement(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:
-    r""":math:`d = z - P_{\mathcal K}(z)` at the shifted point :math:`z = c - \lambda/\gamma`."""
+    r""":math:`d = z - P_{\mathcal K}(z)` at the shifted point :math:`z = c - \lambda/\gamma`.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones, functional as F
+        >>> F.displacement(torch.tensor([1.0]), torch.tensor([-2.0]), 2.0, cones.Nonpositive()).tolist()
+        [2.0]
+    """
     return cone.displacement(c - lam / gamma)
 
 
@@ -76,6 +83,13 @@ def penalty_term(
 
     Returns:
         A 0-d tensor, differentiable in ``c``.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones, functional as F
+        >>> c, lam = torch.tensor([1.0, -2.0]), torch.tensor([-1.0, 0.0])
+        >>> float(F.penalty_term(c, lam, 2.0, cones.Nonpositive()))  # (2/2) 1.5^2 - 1/(2*2)
+        2.0
     """
     r = c - cone.project(c - lam / gamma)
     value = 0.5 * gamma * r.square().sum() - (lam * r).sum()
@@ -88,6 +102,12 @@ def multiplier_update(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: Conve
     r"""Algorithm 1's multiplier line.
 
     :math:`\lambda^{+} = -\gamma\,(z - P_{\mathcal K}(z))` with :math:`z = c - \lambda/\gamma`.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones, functional as F
+        >>> F.multiplier_update(torch.tensor([1.0, -3.0]), torch.zeros(2), 2.0, cones.Nonpositive()).tolist()
+        [-2.0, -0.0]
     """
     return -gamma * displacement(c, lam, gamma, cone)
 
@@ -102,5 +122,11 @@ def shift_estimate(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSe
     with the level's own. Computed as :math:`c - P_{\mathcal K}(z)`, not from
     the multiplier difference, which cancels catastrophically once
     :math:`\lambda/\gamma` is large (long runs, float32).
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones, functional as F
+        >>> F.shift_estimate(torch.tensor([1.0, -2.0]), torch.tensor([-1.0, 0.0]), 2.0, cones.Nonpositive()).tolist()
+        [1.0, 0.0]
     """
     return c - cone.project(c - lam / gamma)

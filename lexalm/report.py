@@ -30,7 +30,12 @@ Status = Literal["feasible", "infeasible", "unknown"]
 
 
 def row_stats(violation_vec: Tensor, shift_vec: Tensor) -> Tensor:
-    """``[sum violation², max violation, sum shift², max shift]`` over rows (0 for no rows), one tensor."""
+    """``[sum violation², max violation, sum shift², max shift]`` over rows (0 for no rows), one tensor.
+
+    Example:
+        >>> import torch
+        >>> row_stats(torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 1.0]])).tolist()
+        [25.0, 5.0, 1.0, 1.0]"""
     v, s = row_norms(violation_vec), row_norms(shift_vec)
     if v.numel() == 0:
         return torch.zeros(4, dtype=v.dtype, device=v.device)
@@ -38,7 +43,12 @@ def row_stats(violation_vec: Tensor, shift_vec: Tensor) -> Tensor:
 
 
 def merge_stats(a: Tensor, b: Tensor) -> Tensor:
-    """Combine two :func:`row_stats` of disjoint row sets."""
+    """Combine two :func:`row_stats` of disjoint row sets.
+
+    Example:
+        >>> import torch
+        >>> merge_stats(torch.tensor([1.0, 1.0, 0.0, 0.0]), torch.tensor([4.0, 2.0, 1.0, 1.0])).tolist()
+        [5.0, 2.0, 1.0, 1.0]"""
     return torch.stack([a[0] + b[0], torch.maximum(a[1], b[1]), a[2] + b[2], torch.maximum(a[3], b[3])])
 
 
@@ -54,6 +64,10 @@ class BlockReport:
         violation_max: :math:`\\max_r \\operatorname{dist}(c_r,\\mathcal K)`.
         shift_norm, shift_max: The closest-feasible shift estimate, 2-norm over rows and row max.
         multiplier_norm: :math:`\\lVert\\lambda\\rVert_2` over the whole table.
+
+    Example:
+        >>> BlockReport("a", 0, 0, 15.0, 2, 3.0, 2.0, 3.0, 2.0, 10.0).violation_max
+        2.0
     """
 
     name: str
@@ -70,7 +84,14 @@ class BlockReport:
 
 @dataclass(frozen=True)
 class LevelReport:
-    """One level's figures (2-norms and maxes over its blocks) and its status."""
+    """One level's figures (2-norms and maxes over its blocks) and its status.
+
+    Example:
+        >>> b = BlockReport("a", 0, 0, 15.0, 2, 3.0, 2.0, 3.0, 2.0, 10.0)
+        >>> c = BlockReport("b", 0, 0, 15.0, 1, 4.0, 4.0, 4.0, 4.0, 1.0)
+        >>> level = LevelReport(0, 0, (b, c), "infeasible")
+        >>> level.violation_norm, level.violation_max, level.feasible
+        (5.0, 4.0, False)"""
 
     level: int
     priority: int
@@ -111,6 +132,19 @@ class Report:
         levels: Highest priority first.
         tol: The status rule's tolerance on the shift estimate.
         source: ``"last update"`` or ``"residuals"`` (figures from residuals passed to ``report``).
+
+    Example:
+        >>> import torch
+        >>> from lexalm import ConstraintBlock, HierarchicalALM, cones
+        >>> x = torch.zeros(1, requires_grad=True)
+        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ...     ConstraintBlock("a", cones.Nonpositive(), shape=(2,), reduction="sum")])
+        >>> alm.update_multipliers({"a": torch.tensor([1.0, -1.0])})
+        >>> rep = alm.report()
+        >>> rep.levels[0].status, rep.block("a").violation_max
+        ('infeasible', 1.0)
+        >>> rep.to_dict()["level0/a/violation_norm"]
+        1.0
     """
 
     outer_iteration: int

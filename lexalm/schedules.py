@@ -32,7 +32,12 @@ Schedule = Callable[[int], float]
 
 @dataclass(frozen=True)
 class Constant:
-    r""":math:`\gamma_i = c`."""
+    r""":math:`\gamma_i = c`.
+
+    Example:
+        >>> Constant(15.0)(100)
+        15.0
+    """
 
     value: float
 
@@ -42,7 +47,12 @@ class Constant:
 
 @dataclass(frozen=True)
 class Harmonic:
-    r""":math:`\gamma_i = c / (i + 1)`: the paper's :math:`\gamma_A` with :math:`c = 5`; :math:`\sum\gamma = \infty`."""
+    r""":math:`\gamma_i = c / (i + 1)`: the paper's :math:`\gamma_A` with :math:`c = 5`; :math:`\sum\gamma = \infty`.
+
+    Example:
+        >>> [Harmonic(5.0)(i) for i in range(3)]
+        [5.0, 2.5, 1.6666666666666667]
+    """
 
     scale: float
 
@@ -52,7 +62,12 @@ class Harmonic:
 
 @dataclass(frozen=True)
 class Polynomial:
-    r""":math:`\gamma_i = c\,(i + 1)^p`; :math:`\sum\gamma = \infty` iff :math:`p \ge -1`."""
+    r""":math:`\gamma_i = c\,(i + 1)^p`; :math:`\sum\gamma = \infty` iff :math:`p \ge -1`.
+
+    Example:
+        >>> [Polynomial(15.0, 1)(i) for i in range(3)]
+        [15.0, 30.0, 45.0]
+    """
 
     scale: float
     power: float
@@ -68,6 +83,10 @@ class Geometric:
     With a cap the penalty is eventually constant, so a ratio of two such
     schedules stops falling: the lexicographic limit of Theorem 1 then no
     longer holds exactly.
+
+    Example:
+        >>> [Geometric(1.0, 10.0, cap=500.0)(i) for i in range(4)]
+        [1.0, 10.0, 100.0, 500.0]
     """
 
     scale: float
@@ -94,6 +113,10 @@ def default_schedules(num_levels: int) -> list[Schedule]:
     :math:`5/(i+1)`: the paper's schedule for two levels; for any ``N``, every
     level has :math:`\sum\gamma=\infty` and a ratio :math:`1/(i+1)` to the
     level above (:math:`1/(3(i+1))` between the two lowest).
+
+    Example:
+        >>> [s(0) for s in default_schedules(3)]
+        [15.0, 15.0, 5.0]
     """
     if num_levels < 1:
         raise ValueError(f"need at least one level, got {num_levels}")
@@ -109,6 +132,10 @@ def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
     Raises:
         ValueError: naming the block and ``i`` when the value is not a positive
             finite number.
+
+    Example:
+        >>> evaluate(Harmonic(5.0), 4, "total_acc")
+        1.0
     """
     try:
         value = float(schedule(i))
@@ -139,6 +166,12 @@ def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: i
           falling toward 0: over the last decade of the horizon it shrinks by
           less than 1%.
         * a schedule gives a non-positive or non-finite value within the horizon.
+
+    Example:
+        >>> check_hierarchy([[("high", Constant(15.0))], [("low", Harmonic(5.0))]])
+        []
+        >>> len(check_hierarchy([[("high", Constant(15.0))], [("low", Constant(15.0))]]))
+        1
     """
     msgs: list[str] = []
     tail = max(horizon // 10, 1)
