@@ -36,6 +36,7 @@ def row_norms(x: Tensor) -> Tensor:
 
     Example:
         >>> import torch
+        >>> from lexalm.cones import row_norms
         >>> row_norms(torch.tensor([[3.0, 4.0], [0.0, -2.0]])).tolist()
         [5.0, 2.0]"""
     if x.ndim == 1:

@@ -34,6 +34,7 @@ def row_stats(violation_vec: Tensor, shift_vec: Tensor) -> Tensor:
 
     Example:
         >>> import torch
+        >>> from lexalm.report import row_stats
         >>> row_stats(torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 1.0]])).tolist()
         [25.0, 5.0, 1.0, 1.0]"""
     v, s = row_norms(violation_vec), row_norms(shift_vec)
@@ -47,6 +48,7 @@ def merge_stats(a: Tensor, b: Tensor) -> Tensor:
 
     Example:
         >>> import torch
+        >>> from lexalm.report import merge_stats
         >>> merge_stats(torch.tensor([1.0, 1.0, 0.0, 0.0]), torch.tensor([4.0, 2.0, 1.0, 1.0])).tolist()
         [5.0, 2.0, 1.0, 1.0]"""
     return torch.stack([a[0] + b[0], torch.maximum(a[1], b[1]), a[2] + b[2], torch.maximum(a[3], b[3])])
@@ -66,6 +68,7 @@ class BlockReport:
         multiplier_norm: :math:`\\lVert\\lambda\\rVert_2` over the whole table.
 
     Example:
+        >>> from lexalm.report import BlockReport
         >>> BlockReport("a", 0, 0, 15.0, 2, 3.0, 2.0, 3.0, 2.0, 10.0).violation_max
         2.0
     """
@@ -87,6 +90,7 @@ class LevelReport:
     """One level's figures (2-norms and maxes over its blocks) and its status.
 
     Example:
+        >>> from lexalm.report import BlockReport, LevelReport
         >>> b = BlockReport("a", 0, 0, 15.0, 2, 3.0, 2.0, 3.0, 2.0, 10.0)
         >>> c = BlockReport("b", 0, 0, 15.0, 1, 4.0, 4.0, 4.0, 4.0, 1.0)
         >>> level = LevelReport(0, 0, (b, c), "infeasible")

@@ -35,6 +35,7 @@ class Constant:
     r""":math:`\gamma_i = c`.
 
     Example:
+        >>> from lexalm.schedules import Constant
         >>> Constant(15.0)(100)
         15.0
     """
@@ -50,6 +51,7 @@ class Harmonic:
     r""":math:`\gamma_i = c / (i + 1)`: the paper's :math:`\gamma_A` with :math:`c = 5`; :math:`\sum\gamma = \infty`.
 
     Example:
+        >>> from lexalm.schedules import Harmonic
         >>> [Harmonic(5.0)(i) for i in range(3)]
         [5.0, 2.5, 1.6666666666666667]
     """
@@ -65,6 +67,7 @@ class Polynomial:
     r""":math:`\gamma_i = c\,(i + 1)^p`; :math:`\sum\gamma = \infty` iff :math:`p \ge -1`.
 
     Example:
+        >>> from lexalm.schedules import Polynomial
         >>> [Polynomial(15.0, 1)(i) for i in range(3)]
         [15.0, 30.0, 45.0]
     """
@@ -85,6 +88,7 @@ class Geometric:
     longer holds exactly.
 
     Example:
+        >>> from lexalm.schedules import Geometric
         >>> [Geometric(1.0, 10.0, cap=500.0)(i) for i in range(4)]
         [1.0, 10.0, 100.0, 500.0]
     """
@@ -115,6 +119,7 @@ def default_schedules(num_levels: int) -> list[Schedule]:
     level above (:math:`1/(3(i+1))` between the two lowest).
 
     Example:
+        >>> from lexalm.schedules import default_schedules
         >>> [s(0) for s in default_schedules(3)]
         [15.0, 15.0, 5.0]
     """
@@ -134,6 +139,7 @@ def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
             finite number.
 
     Example:
+        >>> from lexalm.schedules import Harmonic, evaluate
         >>> evaluate(Harmonic(5.0), 4, "total_acc")
         1.0
     """
@@ -168,6 +174,7 @@ def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: i
         * a schedule gives a non-positive or non-finite value within the horizon.
 
     Example:
+        >>> from lexalm.schedules import Constant, Harmonic, check_hierarchy
         >>> check_hierarchy([[("high", Constant(15.0))], [("low", Harmonic(5.0))]])
         []
         >>> len(check_hierarchy([[("high", Constant(15.0))], [("low", Constant(15.0))]]))
