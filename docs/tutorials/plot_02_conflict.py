@@ -74,22 +74,28 @@ ax.legend(fontsize=8)
 fig.tight_layout()
 
 # %%
-# The error against outer iterations, log-log. The theory predicts an error of
-# about :math:`\nu\,\gamma_{low}/\gamma_{high}` (here :math:`\nu = 1`): the
-# paper's schedule decays like :math:`1/i`, one whose ratio falls like
-# :math:`1/i^2` two orders per decade.
+# The error against outer iterations, log-log. The theory predicts a
+# high-level residual of :math:`\nu\,\gamma_{low}/\gamma_{high}`, with :math:`\nu`
+# the multiplier of the high-level constraint in the low level's least-squares
+# problem :math:`\min \tfrac12\lVert (1 - x)_+\rVert^2` s.t. :math:`x_0 + x_1 \le 1`:
+# at :math:`x^* = (0.5, 0.5)`, :math:`\nu = 0.5`. The iterate then sits
+# :math:`\nu\,\gamma_{low}/\gamma_{high}/\sqrt 2` from :math:`x^*` along :math:`(1, 1)`
+# (dotted lines, not fitted). The paper's schedule decays like :math:`1/i`; a
+# ratio falling like :math:`1/i^2` gains two orders per decade.
 fig, ax = plt.subplots(figsize=(6, 4))
 i = torch.arange(1, n + 1, dtype=torch.float64)
+nu = 0.5
 for label, sched in (("paper: 15, 5/(i+1)", paper), ("15(i+1), 5/(i+1)", fast), ("15(i+1)^2, 5", faster)):
     xs = hier if sched is paper else run(sched, n)
     err = (xs - exact).norm(dim=1)
     line = ax.loglog(i, err, label=label)[0]
     ratio = torch.tensor([sched[1](k) / sched[0](k) for k in range(n)], dtype=torch.float64)
-    ax.loglog(i, ratio * err[-1] / ratio[-1], ":", color=line.get_color())
-    print(f"{label}: error after {n} outer iterations {float(err[-1]):.2e}")
+    ax.loglog(i, nu * ratio / 2**0.5, ":", color=line.get_color())
+    predicted = float(nu * ratio[-1] / 2**0.5)
+    print(f"{label}: error after {n} outer iterations {float(err[-1]):.2e}, predicted {predicted:.2e}")
 ax.set_xlabel("outer iteration i")
 ax.set_ylabel("||x_i - x*||")
-ax.set_title("error (solid) and the penalty ratio, scaled (dotted)")
+ax.set_title("error (solid) and the prediction (dotted)")
 ax.legend()
 fig.tight_layout()
 
