@@ -69,3 +69,31 @@ candidates = ball.project(torch.randn(5000, 3, generator=torch.Generator().manua
 nearest = torch.cdist(pts, candidates).min(1).values
 assert ((pts - proj).norm(dim=1) <= nearest + 1e-6).all()  # no point of the set is closer
 print("Ball passes the projection checks; violation of (3, 0, 0):", ball.violation(torch.tensor([[3.0, 0, 0]])).item())
+
+
+# %%
+# A cone with its polar: the half-space :math:`\mathcal K = \{x : \mathbf 1^\top x \ge 0\}`
+# ("the entries of a row sum to a nonnegative number"). Its polar is the ray
+# :math:`\{-t\mathbf 1 : t \ge 0\}`, and
+# :math:`P_{\mathcal K^\circ}(z) = \min(\mathbf 1^\top z, 0)\,\mathbf 1/n`. Test it as
+# lexalm tests its own cones: Moreau's decomposition with orthogonal parts, the
+# polar part in the polar, idempotence.
+class NonnegativeSum(cones.Cone):
+    event_ndim = 1
+
+    def project_polar(self, z):
+        n = z.shape[-1]
+        return z.sum(-1, keepdim=True).clamp(max=0) / n * torch.ones_like(z)
+
+    def project(self, z):
+        return z - self.project_polar(z)
+
+
+k = NonnegativeSum()
+z = torch.randn(500, 4, generator=torch.Generator().manual_seed(3))
+p, q = k.project(z), k.project_polar(z)
+assert torch.allclose(p + q, z) and (p * q).sum(-1).abs().max() < 1e-5  # Moreau, orthogonal
+assert (p.sum(-1) >= -1e-6).all() and (q <= 1e-7).all() and torch.allclose(q, q.mean(-1, keepdim=True))
+assert torch.allclose(k.project(p), p, atol=1e-6)  # idempotent
+print("NonnegativeSum passes; violation of rows (1, -3, 0, 0) and (1, 1, 0, 0):",
+      k.violation(torch.tensor([[1.0, -3, 0, 0], [1.0, 1, 0, 0]])).tolist())  # fmt: skip
