@@ -498,23 +498,25 @@ class OuterUpdate:
             raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
         alm = self._alm
         parsed = alm._parse(residuals, require_all=False)
-        seen_next = {}
+        masks: dict[str, Tensor] = {}
         for name, rows in parsed.items():
             table = alm._tables[name]
             if name in self._shapes and rows.shape != self._shapes[name]:
                 earlier = self._shapes[name]
                 raise ValueError(f"block {name!r}: shape {rows.shape} differs from an earlier chunk's {earlier}")
             table.check_values(rows)
-            n = table.internal_shape(rows.shape)[0]
-            seen = self._seen.get(name)
-            seen = torch.zeros(n, dtype=torch.bool, device=rows.c.device) if seen is None else seen
-            idx = slice(None) if rows.index is None else rows.index
-            if bool(seen[idx].any()):
-                first = int(seen[idx].nonzero()[0, 0]) if rows.index is None else int(rows.index[seen[idx]][0])
-                raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
-            seen = seen.clone()
-            seen[idx] = True
-            seen_next[name] = seen
+            if name in self._staged:  # a later chunk of this block: its rows must be new
+                mask = self._seen.get(name)
+                if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask
+                    n = table.internal_shape(rows.shape)[0]
+                    mask = torch.zeros(n, dtype=torch.bool, device=rows.c.device)
+                    for index, _ in self._staged[name]:
+                        mask[slice(None) if index is None else index] = True
+                hit = mask if rows.index is None else mask[rows.index]
+                if bool(hit.any()):
+                    first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
+                    raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
+                masks[name] = mask
         for name, rows in parsed.items():  # all checked: stage
             new, stats = alm._evaluate(name, rows)
             self._staged.setdefault(name, []).append((rows.index, new))
@@ -522,7 +524,9 @@ class OuterUpdate:
             count = rows.c.shape[0]
             self._stats[name] = (stats, count) if old is None else (merge_stats(old[0], stats), old[1] + count)
             self._shapes[name] = rows.shape
-            self._seen[name] = seen_next[name]
+            if name in masks:
+                masks[name][slice(None) if rows.index is None else rows.index] = True
+                self._seen[name] = masks[name]
 
     def commit(self) -> None:
         """Write every staged row, advance the counter, compute the next penalties."""
