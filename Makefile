@@ -7,7 +7,7 @@ $(PY):
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q $(TORCH)
 
-.PHONY: demo quickstart test lint convergence docs
+.PHONY: demo quickstart test lint convergence docs bench bench-smoke
 demo: $(PY)  # the main job: the toy-car comparison, quick preset (about 5 minutes on 2 CPU cores)
 	$(PY) -m pip install -q -e ".[examples]"
 	$(PY) -m examples.toy_car --preset quick --out toy_car_results
@@ -33,3 +33,11 @@ docs: $(PY)  # html (tutorials executed) and doctest, failing on any warning
 	$(PY) -m pip install -q -e ".[docs]"
 	$(PY) -m sphinx -W --keep-going -b html docs/source docs/_build/html
 	$(PY) -m sphinx -W --keep-going -b doctest docs/source docs/_build/doctest
+
+bench: $(PY)  # the table of benchmarks/README.md
+	$(PY) -m pip install -q -e ".[bench]"
+	$(PY) benchmarks/run.py
+
+bench-smoke: $(PY)  # every benchmark once, untimed, so that they cannot rot
+	$(PY) -m pip install -q -e ".[bench]"
+	$(PY) -m pytest benchmarks -q --benchmark-disable

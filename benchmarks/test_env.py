@@ -37,12 +37,12 @@ def plain_loop():
         for _ in range(STEPS):
             state = bicycle_step(state, action, cfg.dt, cfg.wheelbase)
             fx, fy = front_midpoint(state, cfg)
-            s_front, _ = track.project(fx, fy)
+            s_front, _ = track.project(fx, fy)  # the trigger's progress gap
             _, lat = track.project(state[:, 0], state[:, 1])
             collided |= overlaps(state, cfg, ped)
-            free_distance(state, cfg, ped)
-            (lat.abs() > cfg.road_half_width)
-        return collided
+            d_ped = free_distance(state, cfg, ped)
+            offroad = lat.abs() > cfg.road_half_width
+        return collided, s_front, d_ped, offroad
 
     return run
 

@@ -134,7 +134,8 @@ def mlp_lexalm():
     def step():
         pred = net(obs)
         acc = pred[:, 0].square() + (v.square() / 0.3 * pred[:, 1]).square() - 6.25
-        lag = alm.lagrangian((pred - target).square().mean(), {"acc": (acc, index), "ped": (pred[vis, 0] + 2, index[vis])})
+        given = {"acc": (acc, index), "ped": (pred[vis, 0] + 2, index[vis])}
+        lag = alm.lagrangian((pred - target).square().mean(), given)
         alm.zero_grad()
         lag.backward()
         alm.step()
