@@ -1,5 +1,6 @@
 """The toy-car env: 2000 batched rollouts of 260 steps with a trivial policy, against a plain torch loop of the
-same dynamics (bicycle step, progress, pedestrian trigger and collision flags); dataset generation; evaluation."""
+same dynamics (bicycle step, progress, pedestrian trigger and collision flags) that records the same per-step
+outputs an evaluation reads (a rollout is for its trajectories); dataset generation."""
 
 import pytest
 import torch
@@ -31,18 +32,21 @@ def plain_loop():
     start = env.reset()
 
     def run():
+        """The same transitions, and the same per-step record an evaluation reads, stacked at the end."""
         state = start["state"].clone()
         collided = torch.zeros(B, dtype=torch.bool)
         action = torch.zeros(B, 2)
+        record = []
         for _ in range(STEPS):
             state = bicycle_step(state, action, cfg.dt, cfg.wheelbase)
             fx, fy = front_midpoint(state, cfg)
             s_front, _ = track.project(fx, fy)  # the trigger's progress gap
-            _, lat = track.project(state[:, 0], state[:, 1])
-            collided |= overlaps(state, cfg, ped)
-            d_ped = free_distance(state, cfg, ped)
-            offroad = lat.abs() > cfg.road_half_width
-        return collided, s_front, d_ped, offroad
+            progress, lat = track.project(state[:, 0], state[:, 1])
+            hit = overlaps(state, cfg, ped)
+            collided = collided | hit
+            record.append((state, action, free_distance(state, cfg, ped), progress, lat, s_front, hit, collided,
+                           lat.abs() > cfg.road_half_width))  # fmt: skip
+        return [torch.stack(x, 1) for x in zip(*record)]
 
     return run
 

@@ -142,6 +142,7 @@ class ToyCarEnv(EnvBase):
             shape=B, device=dev,
         )  # fmt: skip
         lim = torch.tensor([self.cfg.max_accel, self.cfg.max_tau], dtype=f, device=dev)
+        self._action_limit = lim
         self.action_spec = Bounded(low=-lim.expand(*B, 2), high=lim.expand(*B, 2), shape=(*B, 2), dtype=f, device=dev)
         self.reward_spec = real()
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=dev)
@@ -203,9 +204,8 @@ class ToyCarEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.cfg
-        action = tensordict.get("action")
-        lim = torch.tensor([cfg.max_accel, cfg.max_tau], dtype=action.dtype, device=action.device)
-        action = torch.maximum(torch.minimum(action, lim), -lim)
+        lim = self._action_limit
+        action = tensordict.get("action").clamp(-lim, lim)
         state = bicycle_step(tensordict.get("state"), action, cfg.dt, cfg.wheelbase)
         left = (tensordict.get("ped_steps_left") - 1).clamp(min=0)
         appeared, left = self._trigger(state, tensordict.get("event"), tensordict.get("appeared"), left)
