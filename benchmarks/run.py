@@ -1,4 +1,6 @@
-"""Run the benchmarks and print the table of benchmarks/README.md: ``python benchmarks/run.py``.
+"""Run the benchmarks and print the tables of benchmarks/README.md: ``python benchmarks/run.py [PYTEST ARGS]``.
+
+Extra arguments go to pytest (``-k convergence`` runs one file's benchmarks).
 
 Medians of each benchmark, and the ratio of each implementation to the group's baseline (the hand-written
 loop, the bare tensor expression, the plain torch loop), all measured side by side in one run.
@@ -30,10 +32,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
         subprocess.run([sys.executable, "-m", "pytest", str(here), "-q", "--benchmark-only",
-                        f"--benchmark-json={out}"], check=True)  # fmt: skip
+                        f"--benchmark-json={out}", *sys.argv[1:]], check=True)  # fmt: skip
         data = json.loads(out.read_text())
     groups: dict[str, dict[str, float]] = {}
+    convergence = [b["extra_info"] for b in data["benchmarks"] if b["group"] == "convergence"]
+    toy = [b["extra_info"] for b in data["benchmarks"] if b["group"] == "toy car per schedule"]
     for b in data["benchmarks"]:
+        if b["group"] in ("convergence", "toy car per schedule"):
+            continue
         impl = b["params"]["impl"] if b.get("params") else b["name"]
         groups.setdefault(b["group"], {})[impl] = b["stats"]["median"]
     cores = data["machine_info"].get("cpu", {}).get("count")
@@ -51,6 +57,22 @@ def main() -> None:
         if group == "tiny step" and {"hand", "lexalm", "cooper"} <= impls.keys():
             ours, theirs = impls["lexalm"] - impls["hand"], impls["cooper"] - impls["hand"]
             print(f"| {group} | overhead above hand | lexalm {ours * 1e6:.0f} µs, Cooper {theirs * 1e6:.0f} µs | – | |")
+    if convergence:
+        print()
+        print("| problem | schedule (high → low) | outer iterations to 1e-2 | 1e-4 | 1e-6 | error at the budget |")
+        print("|---|---|---|---|---|---|")
+        for c in convergence:
+            print(f"| {c['problem']} | {c['schedule']} | {c['0.01']} | {c['0.0001']} | {c['1e-06']} | "
+                  f"{c['final_error']:.2e} |")  # fmt: skip
+    if toy:
+        print()
+        print("| toy car, hierarchical, schedule | collisions | steps above 2.5 | mean excess | off road | "
+              "B max violation (train) | A violation norm (train) |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|")
+        for t in toy:
+            rates = f"{100 * t['collision_rate']:.1f}% | {100 * t['acc_violation_step_share']:.2f}%"
+            rest = f"{t['acc_excess_mean']:.2f} | {100 * t['offroad_rate']:.1f}% | {t['pedestrian_violation_max']:.3f}"
+            print(f"| {t['schedule']} | {rates} | {rest} | {t['total_acc_violation_norm']:.1f} |")
 
 
 if __name__ == "__main__":

@@ -72,6 +72,7 @@ class TrainConfig:
     # B's rows per step: "in_batch" (the visible rows of the uniform batch) or "stratified" (ped_batch of their own)
     ped_sampling: str = "in_batch"
     inner_lr_final: float = 0.1  # lr factor at the end of each inner loop (cosine from 1); see README
+    schedule: str = "paper"  # hierarchical penalties (B | A): see train.HIERARCHICAL_SCHEDULES
     flat_normalization: str = "per_row"  # "per_row": A and B rows weigh the same (paper: "treated equally")
 
 

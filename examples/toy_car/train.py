@@ -31,6 +31,14 @@ from .env import OBS_DIM
 
 METHODS = ("hierarchical", "acc_only", "flat")
 
+# The hierarchical method's penalties (B high, A low) by name; "paper" is the appendix's.
+HIERARCHICAL_SCHEDULES = {
+    "paper": (schedules.Constant(15.0), schedules.Harmonic(5.0)),
+    "polynomial": (schedules.Polynomial(15.0, 1), schedules.Harmonic(5.0)),
+    "polynomial2": (schedules.Polynomial(15.0, 2), schedules.Constant(5.0)),
+    "geometric": (schedules.Geometric(15.0, 1.5, cap=1e4), schedules.Constant(5.0)),
+}
+
 
 def mlp(hidden: tuple[int, ...]) -> nn.Sequential:
     layers: list[nn.Module] = []
@@ -86,9 +94,12 @@ def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
     n_a, n_b = data.n, data.ped_rows.numel()
     harmonic = schedules.Harmonic(5.0)
     if method == "hierarchical":
+        if cfg.train.schedule not in HIERARCHICAL_SCHEDULES:
+            raise ValueError(f"schedule must be one of {sorted(HIERARCHICAL_SCHEDULES)}, got {cfg.train.schedule!r}")
+        gamma_b, gamma_a = HIERARCHICAL_SCHEDULES[cfg.train.schedule]
         return [
-            ConstraintBlock("pedestrian", cones.Nonpositive(), priority=0, penalty=15.0, shape=(n_b,)),
-            ConstraintBlock("total_acc", cones.Nonpositive(), priority=1, penalty=harmonic, shape=(n_a,)),
+            ConstraintBlock("pedestrian", cones.Nonpositive(), priority=0, penalty=gamma_b, shape=(n_b,)),
+            ConstraintBlock("total_acc", cones.Nonpositive(), priority=1, penalty=gamma_a, shape=(n_a,)),
         ]
     if method == "acc_only":
         return [ConstraintBlock("total_acc", cones.Nonpositive(), priority=0, penalty=harmonic, shape=(n_a,))]

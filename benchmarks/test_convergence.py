@@ -1,0 +1,59 @@
+"""Convergence: outer iterations to reach 1e-2, 1e-4 and 1e-6 of the exact lexicographic answer.
+
+Every reference case and seeded random 3-level QPs, for the paper's schedule and each schedule family lexalm
+ships, with (near) exact inner solves (LBFGS, float64). The iteration counts go to the benchmark's
+``extra_info`` (``benchmarks/run.py`` prints them); a run that does not get there within the budget says so.
+With ``--benchmark-disable`` (the CI smoke run) the budget is 5 outer iterations.
+"""
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from problems import CASES, random_case, run_alm, soc_ball_case
+
+from lexalm import schedules as S
+
+BUDGET = 1000
+TOLS = (1e-2, 1e-4, 1e-6)
+
+
+def families(levels: int) -> dict:
+    if levels == 2:
+        return {
+            "paper 15 | 5/(i+1)": [S.Constant(15), S.Harmonic(5)],
+            "polynomial 15(i+1) | 5/(i+1)": [S.Polynomial(15, 1), S.Harmonic(5)],
+            "polynomial 15(i+1)^2 | 5": [S.Polynomial(15, 2), S.Constant(5)],
+            "geometric 15*1.5^i cap 1e4 | 5": [S.Geometric(15, 1.5, cap=1e4), S.Constant(5)],
+        }
+    return {
+        "default 15(i+1) | 15 | 5/(i+1)": S.default_schedules(3),
+        "polynomial 15(i+1)^2 | 15(i+1) | 5": [S.Polynomial(15, 2), S.Polynomial(15, 1), S.Constant(5)],
+        "geometric caps 1e4 | 1e3 | 5": [S.Geometric(15, 1.5, cap=1e4), S.Geometric(15, 1.2, cap=1e3), S.Constant(5)],
+    }
+
+
+PROBLEMS = {c.name: c for c in [*CASES, soc_ball_case()]}
+RUNS = [(name, label) for name, case in PROBLEMS.items() for label in families(case.num_levels)]
+RUNS += [(f"qp3-{seed}", label) for seed in range(3) for label in families(3)]
+
+
+@pytest.mark.parametrize("problem, schedule", RUNS, ids=[f"{p}:{s.split()[0]}" for p, s in RUNS])
+def test_convergence(benchmark, problem, schedule):
+    case = PROBLEMS[problem] if problem in PROBLEMS else random_case(int(problem.split("-")[1]), 3)
+    budget = 5 if benchmark.disabled else BUDGET
+    sched = families(case.num_levels)[schedule]
+    answer = torch.tensor(case.answer, dtype=torch.float64)
+    errs: list[float] = []
+
+    def run():
+        _, xs = run_alm(case, sched, budget)
+        errs[:] = [float((x - answer).norm()) for x in xs]
+
+    benchmark.group = "convergence"
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    hits = {f"{t:g}": next((i + 1 for i, e in enumerate(errs) if e <= t), f">{budget}") for t in TOLS}
+    benchmark.extra_info.update({"problem": problem, "schedule": schedule, "final_error": errs[-1], **hits})
