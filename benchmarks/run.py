@@ -31,8 +31,10 @@ def main() -> None:
     here = Path(__file__).resolve().parent
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
-        subprocess.run([sys.executable, "-m", "pytest", str(here), "-q", "--benchmark-only",
-                        f"--benchmark-json={out}", *sys.argv[1:]], check=True)  # fmt: skip
+        done = subprocess.run([sys.executable, "-m", "pytest", str(here), "-q", "--benchmark-only",
+                               f"--benchmark-json={out}", *sys.argv[1:]], capture_output=True, text=True)  # fmt: skip
+        if done.returncode != 0:
+            sys.exit(done.stdout + done.stderr)
         data = json.loads(out.read_text())
     groups: dict[str, dict[str, float]] = {}
     convergence = [b["extra_info"] for b in data["benchmarks"] if b["group"] == "convergence"]
@@ -62,7 +64,8 @@ def main() -> None:
         print("| problem | schedule (high → low) | outer iterations to 1e-2 | 1e-4 | 1e-6 | error at the budget |")
         print("|---|---|---|---|---|---|")
         for c in convergence:
-            print(f"| {c['problem']} | {c['schedule']} | {c['0.01']} | {c['0.0001']} | {c['1e-06']} | "
+            label = c["schedule"].replace(" | ", ", ")
+            print(f"| {c['problem']} | {label} | {c['0.01']} | {c['0.0001']} | {c['1e-06']} | "
                   f"{c['final_error']:.2e} |")  # fmt: skip
     if toy:
         print()

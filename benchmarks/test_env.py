@@ -63,3 +63,15 @@ def test_dataset_generation(benchmark):
 
     benchmark.group = "toy car data"
     benchmark.pedantic(lambda: generate(CFG, 1000, seed=0), rounds=3, warmup_rounds=0)
+
+
+def test_evaluation_with_the_paper_policy(benchmark):
+    """2000 closed-loop rollouts of 13 s with an untrained 4x512 tanh policy (the paper's size)."""
+    from examples.toy_car.evaluate import rollout
+    from examples.toy_car.train import Policy
+
+    torch.manual_seed(0)
+    policy = Policy((512, 512, 512, 512), torch.zeros(2), torch.ones(2)).eval()
+    n = 20 if benchmark.disabled else CFG.rollouts
+    benchmark.group = "toy car data"
+    benchmark.pedantic(lambda: rollout(policy.act, CFG, seed=0, n=n), rounds=1, warmup_rounds=0)
