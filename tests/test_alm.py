@@ -506,6 +506,9 @@ def test_default_penalties_per_level():
         ],
     )
     assert alm.levels == [["b"], ["a", "c"], ["d"]]
+    assert [alm.level_of(n) for n in "abcd"] == [1, 0, 1, 2]
+    with pytest.raises(KeyError, match="unknown block"):
+        alm.level_of("z")
     assert [alm.penalty(n) for n in "bacd"] == [15.0, 15.0, 15.0, 5.0]
     for _ in range(3):
         alm.update_multipliers({n: torch.zeros(1) for n in "abcd"})

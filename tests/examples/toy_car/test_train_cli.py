@@ -73,3 +73,36 @@ def test_summarize_reads_results(tmp_path, capsys):
     summarize([str(tmp_path / "r.json")])
     out = capsys.readouterr().out
     assert "| 3 | 18.0% | 0.0% | 30.0% | 10.0% | yes |" in out
+
+
+def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
+    import pytest
+
+    from examples.toy_car.train import HIERARCHICAL_SCHEDULES
+
+    data = Data.build(load_or_generate(TINY, tmp_path / "ds", TINY.demos, seed=0))
+    strat = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, ped_sampling="stratified"))
+    _, alm, hist = train("hierarchical", data, strat, seed=0, progress=False)
+    assert alm.outer_iteration == TINY.train.outer and len(hist) == TINY.train.outer
+    for name, (gamma_b, gamma_a) in HIERARCHICAL_SCHEDULES.items():
+        cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule=name))
+        blocks = {b.name: b for b in make_blocks("hierarchical", data, cfg)}
+        assert blocks["pedestrian"].penalty(3) == gamma_b(3) and blocks["total_acc"].penalty(3) == gamma_a(3)
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        make_blocks(
+            "hierarchical", data, dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule="x"))
+        )
+    bad = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, ped_sampling="x"))
+    with pytest.raises(ValueError, match="ped_sampling"):
+        train("hierarchical", data, bad, seed=0, progress=False)
+
+
+def test_set_overrides_parse_as_the_field_types():
+    import pytest
+
+    from examples.toy_car.__main__ import override
+
+    tc = override(TINY.train, ["inner=7", "lr=0.5", "hidden=8,4", "ped_sampling=stratified"])
+    assert (tc.inner, tc.lr, tc.hidden, tc.ped_sampling) == (7, 0.5, (8, 4), "stratified")
+    with pytest.raises(SystemExit, match="FIELD=VALUE"):
+        override(TINY.train, ["nope=1"])
