@@ -1,54 +1,78 @@
 """The toy-car env: 2000 batched rollouts of 260 steps with a trivial policy, against a plain torch loop of the
-same dynamics (bicycle step, progress, pedestrian trigger and collision flags) that records the same per-step
-outputs an evaluation reads (a rollout is for its trajectories); dataset generation."""
+same dynamics (bicycle step, pedestrian trigger and visibility, collision and off-road flags) that records the
+same per-step outputs an evaluation reads; dataset generation; the 2000-rollout evaluation with a 4x512 policy."""
 
 import pytest
 import torch
 
 from examples.toy_car.config import preset
-from examples.toy_car.env import ToyCarEnv, bicycle_step, free_distance, front_midpoint, overlaps
+from examples.toy_car.env import ToyCarEnv, bicycle_step, free_distance, front_midpoint, heading, overlaps
+from examples.toy_car.evaluate import EVAL_KEYS
 
 CFG = preset("quick")
 B, STEPS = 2000, 260
 
 
-def trivial(td):
-    return td.set("action", torch.zeros(B, 2))
+def env_rollout(b=B, steps=STEPS, actions=None):
+    """What ``evaluate.rollout`` does: a lazy rollout, then the keys an evaluation reads stacked over time.
 
+    The policy is zero, or replays ``actions [b, steps, 2]`` open loop."""
+    env = ToyCarEnv(CFG.env, batch_size=b, max_steps=steps, seed=0)
 
-def env_rollout():
-    env = ToyCarEnv(CFG.env, batch_size=B, max_steps=STEPS, seed=0)
+    def policy(td):
+        t = int(td.get("step_count")[0, 0])
+        return td.set("action", torch.zeros(b, 2) if actions is None else actions[:, t])
 
     def run():
         with torch.no_grad():
-            env.rollout(STEPS, policy=trivial, break_when_any_done=False)
+            ro = env.rollout(steps, policy=policy, break_when_any_done=False, return_contiguous=False)
+        return ro.select(*EVAL_KEYS).contiguous()
 
     return run
 
 
-def plain_loop():
-    env = ToyCarEnv(CFG.env, batch_size=B, max_steps=STEPS, seed=0)
+def plain_loop(b=B, steps=STEPS, actions=None):
+    """The same transitions written as a bare loop over tensors, recording ``EVAL_KEYS``, stacked at the end."""
+    env = ToyCarEnv(CFG.env, batch_size=b, max_steps=steps, seed=0)
     cfg, track, ped = env.cfg, env.track, env.ped
-    start = env.reset()
+    first, lim = env.reset(), env._action_limit
 
     def run():
-        """The same transitions, and the same per-step record an evaluation reads, stacked at the end."""
-        state = start["state"].clone()
-        collided = torch.zeros(B, dtype=torch.bool)
-        action = torch.zeros(B, 2)
+        state, d, left = first["state"], first["d_ped"][:, 0], first["ped_steps_left"][:, 0]
+        event, appeared, collided = first["event"][:, 0], first["appeared"][:, 0], first["collided"][:, 0]
         record = []
-        for _ in range(STEPS):
-            state = bicycle_step(state, action, cfg.dt, cfg.wheelbase)
-            fx, fy = front_midpoint(state, cfg)
-            s_front, _ = track.project(fx, fy)  # the trigger's progress gap
-            progress, lat = track.project(state[:, 0], state[:, 1])
-            hit = overlaps(state, cfg, ped)
-            collided = collided | hit
-            record.append((state, action, free_distance(state, cfg, ped), progress, lat, s_front, hit, collided,
-                           lat.abs() > cfg.road_half_width))  # fmt: skip
+        for t in range(steps):
+            action = torch.zeros(b, 2) if actions is None else actions[:, t].clamp(-lim, lim)
+            visible = left > 0
+            nxt = bicycle_step(state, action, cfg.dt, cfg.wheelbase)
+            cs = heading(nxt)
+            front = front_midpoint(nxt, cfg, cs)
+            s_front, _ = track.project(*front)
+            gap = torch.remainder(env.ped_progress - s_front, track.length)
+            start = event & ~appeared & (gap <= cfg.trigger_distance)
+            left = torch.where(start, env.visible_steps, (left - 1).clamp(min=0))
+            appeared = appeared | start
+            _, lat = track.project(nxt[:, 0], nxt[:, 1])
+            collided = collided | ((left > 0) & overlaps(nxt, cfg, ped, cs))
+            record.append((action, state, d, visible, collided, appeared, lat.abs() > cfg.road_half_width))
+            state, d = nxt, free_distance(nxt, cfg, ped, front)
         return [torch.stack(x, 1) for x in zip(*record)]
 
     return run
+
+
+def test_plain_loop_is_the_env():
+    """The baseline is honest: replaying an expert's actions, it computes what the env's rollout returns, bit for
+    bit (pedestrians appear and some cars hit them, so every branch is exercised)."""
+    from examples.toy_car.evaluate import rollout
+    from examples.toy_car.expert import Expert
+
+    actions = rollout(Expert(CFG.expert, CFG.env, seed=1), CFG, seed=0, n=300).get("action")
+    steps = actions.shape[1]
+    ro, plain = env_rollout(300, steps, actions)(), plain_loop(300, steps, actions)()
+    for key, value in zip(EVAL_KEYS, plain):
+        assert torch.equal(ro.get(key).reshape(value.shape), value), key
+    assert plain[4][:, -1].any() and plain[5][:, -1].any()  # collisions and pedestrian events happened
 
 
 @pytest.mark.parametrize("impl", ["plain", "torchrl"])

@@ -38,8 +38,9 @@ def generate(cfg: Config, n: int, seed: int) -> TensorDict:
     steps = round(cfg.demo_time / cfg.env.dt)
     env = ToyCarEnv(cfg.env, batch_size=n, max_steps=steps, seed=seed)
     with torch.no_grad():
-        ro = env.rollout(steps, policy=Expert(cfg.expert, cfg.env, seed=seed + 1), break_when_any_done=False)
-    td = ro.select(*KEYS, *(("next", k) for k in NEXT_KEYS))
+        expert = Expert(cfg.expert, cfg.env, seed=seed + 1)
+        ro = env.rollout(steps, policy=expert, break_when_any_done=False, return_contiguous=False)
+    td = ro.select(*KEYS, *(("next", k) for k in NEXT_KEYS)).contiguous()
     td.set("is_init", td.get("step_count") == 0)
     td.set("traj_id", torch.arange(n).unsqueeze(1).expand(n, steps).unsqueeze(-1).clone())
     return td.reshape(-1).contiguous()

@@ -61,35 +61,47 @@ def bicycle_step(state: Tensor, action: Tensor, dt: float, wheelbase: float) -> 
     )
 
 
-def front_midpoint(state: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
-    x, y, psi, _ = state.unbind(-1)
+Heading = tuple[Tensor, Tensor]
+"""``(cos psi, sin psi)`` of a state, computed once per step and shared by the functions below."""
+
+
+def heading(state: Tensor) -> Heading:
+    psi = state[..., 2]
+    return torch.cos(psi), torch.sin(psi)
+
+
+def front_midpoint(state: Tensor, cfg: EnvConfig, cs: Heading | None = None) -> tuple[Tensor, Tensor]:
+    c, s = cs or heading(state)
     reach = cfg.wheelbase + cfg.front_overhang
-    return x + reach * torch.cos(psi), y + reach * torch.sin(psi)
+    return state[..., 0] + reach * c, state[..., 1] + reach * s
 
 
-def free_distance(state: Tensor, cfg: EnvConfig, ped: tuple[float, float]) -> Tensor:
+def free_distance(
+    state: Tensor, cfg: EnvConfig, ped: tuple[float, float], front: tuple[Tensor, Tensor] | None = None
+) -> Tensor:
     """d_ped: distance from the front-edge midpoint to the pedestrian's centre, minus (1 + margin) radius."""
-    fx, fy = front_midpoint(state, cfg)
+    fx, fy = front or front_midpoint(state, cfg)
     return torch.hypot(fx - ped[0], fy - ped[1]) - (1 + cfg.ped_margin) * cfg.ped_radius
 
 
-def overlaps(state: Tensor, cfg: EnvConfig, ped: tuple[float, float]) -> Tensor:
+def overlaps(state: Tensor, cfg: EnvConfig, ped: tuple[float, float], cs: Heading | None = None) -> Tensor:
     """Whether the car's rectangle overlaps the pedestrian's disk (the nearest rectangle point to the centre)."""
-    x, y, psi, _ = state.unbind(-1)
+    x, y = state[..., 0], state[..., 1]
     dx, dy = ped[0] - x, ped[1] - y
-    c, s = torch.cos(psi), torch.sin(psi)
+    c, s = cs or heading(state)
     u, w = c * dx + s * dy, -s * dx + c * dy  # the centre in the car's frame
     uc = u.clamp(-cfg.rear_overhang, cfg.wheelbase + cfg.front_overhang)
     wc = w.clamp(-cfg.car_width / 2, cfg.car_width / 2)
     return torch.hypot(u - uc, w - wc) < cfg.ped_radius
 
 
-def normalize(state: Tensor, visible: Tensor, cfg: EnvConfig) -> Tensor:
+def normalize(state: Tensor, visible: Tensor, cfg: EnvConfig, cs: Heading | None = None) -> Tensor:
     """The policy's input: (x, y) over the track's half extents, cos psi, sin psi, (v - 1.5)/0.5, one-hot visibility."""
-    x, y, psi, v = state.unbind(-1)
+    x, y, _, v = state.unbind(-1)
+    c, s = cs or heading(state)
     half_x, half_y = cfg.straight / 2 + cfg.radius + cfg.road_half_width, cfg.radius + cfg.road_half_width
     vis = visible.to(state.dtype).squeeze(-1)
-    return torch.stack([x / half_x, y / half_y, torch.cos(psi), torch.sin(psi), (v - 1.5) / 0.5, 1 - vis, vis], -1)
+    return torch.stack([x / half_x, y / half_y, c, s, (v - 1.5) / 0.5, 1 - vis, vis], -1)
 
 
 class ToyCarEnv(EnvBase):
@@ -150,30 +162,39 @@ class ToyCarEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self.rng.manual_seed(int(seed) if seed is not None else 0)
 
-    # -- the pieces of a transition, shared by reset and step
-    def _observe(self, state: Tensor, visible: Tensor, collided: Tensor) -> dict[str, Tensor]:
+    # -- what a transition outputs for a new state, shared by reset and step
+    def _observe(
+        self, state: Tensor, event: Tensor, appeared: Tensor, left: Tensor, collided: Tensor
+    ) -> dict[str, Tensor]:
+        """The observation keys and the pedestrian's bookkeeping at ``state``.
+
+        The pedestrian appears once, when the progress gap from the front-edge midpoint to it falls to the trigger
+        distance; ``left`` counts its remaining visible steps. ``cos psi``, ``sin psi`` and the front midpoint are
+        computed once here and shared.
+        """
+        cs = heading(state)
+        front = front_midpoint(state, self.cfg, cs)
+        s_front, _ = self.track.project(*front)
+        gap = torch.remainder(self.ped_progress - s_front, self.track.length).unsqueeze(-1)
+        start = event & ~appeared & (gap <= self.cfg.trigger_distance)
+        left = torch.where(start, self.visible_steps, left)
+        visible = left > 0
         progress, lateral = self.track.project(state[..., 0], state[..., 1])
-        hit = visible & overlaps(state, self.cfg, self.ped).unsqueeze(-1)
+        hit = visible & overlaps(state, self.cfg, self.ped, cs).unsqueeze(-1)
         return {
-            "observation": normalize(state, visible, self.cfg),
+            "observation": normalize(state, visible, self.cfg, cs),
             "state": state,
-            "d_ped": free_distance(state, self.cfg, self.ped).unsqueeze(-1),
+            "d_ped": free_distance(state, self.cfg, self.ped, front).unsqueeze(-1),
             "progress": progress.unsqueeze(-1),
             "lateral": lateral.unsqueeze(-1),
             "ped_visible": visible,
             "collision": hit,
             "collided": collided | hit,
             "offroad": lateral.abs().unsqueeze(-1) > self.cfg.road_half_width,
+            "event": event,
+            "appeared": appeared | start,
+            "ped_steps_left": left,
         }
-
-    def _trigger(self, state: Tensor, event: Tensor, appeared: Tensor, left: Tensor) -> tuple[Tensor, Tensor]:
-        """Update (appeared, steps left): the pedestrian appears once, at the trigger distance."""
-        fx, fy = front_midpoint(state, self.cfg)
-        s_front, _ = self.track.project(fx, fy)
-        gap = torch.remainder(self.ped_progress - s_front, self.track.length).unsqueeze(-1)
-        start = event & ~appeared & (gap <= self.cfg.trigger_distance)
-        left = torch.where(start, torch.full_like(left, self.visible_steps), left)
-        return appeared | start, left
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         cfg, B, dev, f = self.cfg, self.batch_size, self.device, torch.get_default_dtype()
@@ -188,12 +209,8 @@ class ToyCarEnv(EnvBase):
         event = (u[..., 3] < cfg.event_probability).unsqueeze(-1)
         no = torch.zeros((*B, 1), dtype=torch.bool, device=dev)
         zero = torch.zeros((*B, 1), dtype=torch.int64, device=dev)
-        appeared, left = self._trigger(state, event, no, zero)
-        out = {
-            **self._observe(state, left > 0, no),
-            "event": event, "appeared": appeared, "ped_steps_left": left, "step_count": zero,
-            "done": no, "terminated": no, "truncated": no,
-        }  # fmt: skip
+        out = {**self._observe(state, event, no, zero, no), "step_count": zero, "done": no, "terminated": no,
+               "truncated": no}  # fmt: skip
         new = TensorDict(out, batch_size=B, device=dev)
         if tensordict is not None and "_reset" in tensordict:
             mask = tensordict.get("_reset").reshape(*B, 1)
@@ -208,14 +225,12 @@ class ToyCarEnv(EnvBase):
         action = tensordict.get("action").clamp(-lim, lim)
         state = bicycle_step(tensordict.get("state"), action, cfg.dt, cfg.wheelbase)
         left = (tensordict.get("ped_steps_left") - 1).clamp(min=0)
-        appeared, left = self._trigger(state, tensordict.get("event"), tensordict.get("appeared"), left)
-        obs = self._observe(state, left > 0, tensordict.get("collided"))
+        event, appeared, collided = tensordict.get("event"), tensordict.get("appeared"), tensordict.get("collided")
+        obs = self._observe(state, event, appeared, left, collided)
         steps = tensordict.get("step_count") + 1
         truncated = steps >= self.max_steps
         out = {
-            **obs,
-            "event": tensordict.get("event"), "appeared": appeared, "ped_steps_left": left, "step_count": steps,
-            "reward": -obs["collision"].to(state.dtype),
+            **obs, "step_count": steps, "reward": -obs["collision"].to(state.dtype),
             "done": truncated, "terminated": torch.zeros_like(truncated), "truncated": truncated,
         }  # fmt: skip
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
@@ -228,4 +243,7 @@ def total_acceleration(action: Tensor, state: Tensor, wheelbase: float) -> Tenso
     return torch.hypot(a, v.square() / wheelbase * tau)
 
 
-__all__ = ["ToyCarEnv", "bicycle_step", "free_distance", "normalize", "overlaps", "total_acceleration"]
+__all__ = [
+    "ToyCarEnv", "bicycle_step", "free_distance", "front_midpoint", "heading", "normalize", "overlaps",
+    "total_acceleration",
+]  # fmt: skip

@@ -22,14 +22,29 @@ def wilson(k: int, n: int, z: float = 1.959964) -> list[float]:
     return [max(0.0, centre - half), min(1.0, centre + half)]
 
 
+EVAL_KEYS = ("action", "state", "d_ped", "ped_visible", ("next", "collided"), ("next", "appeared"), ("next", "offroad"))
+"""What :func:`metrics`, :func:`required_deceleration` and the figures read from a rollout."""
+
+
 def rollout(
-    policy: Callable[[TensorDict], TensorDict], cfg: Config, seed: int, n: int | None = None, device: str = "cpu"
+    policy: Callable[[TensorDict], TensorDict],
+    cfg: Config,
+    seed: int,
+    n: int | None = None,
+    device: str = "cpu",
+    keys: tuple = EVAL_KEYS,
 ) -> TensorDict:
-    """``n`` (default ``cfg.rollouts``) closed-loop rollouts of ``eval_time``; the env is seeded with ``seed``."""
+    """``n`` (default ``cfg.rollouts``) closed-loop rollouts of ``eval_time``; the env is seeded with ``seed``.
+
+    Returns ``keys`` stacked over time, ``[n, steps, ...]``: the rollout is kept lazy (one tensordict per step)
+    and only the keys asked for are stacked, which is most of what an evaluation's rollout costs beyond the
+    dynamics.
+    """
     steps = round(cfg.eval_time / cfg.env.dt)
     env = ToyCarEnv(cfg.env, batch_size=n or cfg.rollouts, max_steps=steps, device=device, seed=seed)
     with torch.no_grad():
-        return env.rollout(steps, policy=policy, break_when_any_done=False)
+        ro = env.rollout(steps, policy=policy, break_when_any_done=False, return_contiguous=False)
+    return ro.select(*keys).contiguous()
 
 
 def metrics(ro: TensorDict, cfg: Config) -> dict:

@@ -68,8 +68,9 @@ class Track:
         # left turn: angle in [pi/2, 3pi/2]
         th_l = torch.remainder(torch.atan2(y, x + half), 2 * math.pi)
         s_l, l_l = 2 * S + A + R * (th_l - math.pi / 2), R - torch.hypot(x + half, y)
-        s = torch.where(x > half, s_r, torch.where(x < -half, s_l, torch.where(y < 0, s_bot, s_top)))
-        lat = torch.where(x > half, l_r, torch.where(x < -half, l_l, torch.where(y < 0, l_bot, l_top)))
+        right, left, bottom = x > half, x < -half, y < 0
+        s = torch.where(right, s_r, torch.where(left, s_l, torch.where(bottom, s_bot, s_top)))
+        lat = torch.where(right, l_r, torch.where(left, l_l, torch.where(bottom, l_bot, l_top)))
         return torch.remainder(s, self.length), lat
 
     def max_curvature_ahead(self, s: Tensor, preview: float, samples: int = 5) -> Tensor:
