@@ -61,7 +61,8 @@ def main() -> None:
             print(f"| {group} | overhead above hand | lexalm {ours * 1e6:.0f} µs, Cooper {theirs * 1e6:.0f} µs | – | |")
     if convergence:
         print()
-        print("| problem | schedule (high → low) | outer iterations to 1e-2 | 1e-4 | 1e-6 | error at the budget |")
+        print("| problem | schedule (high → low) | outer iterations from which the error stays within 1e-2 | 1e-4 | "
+              "1e-6 | error at the budget |")  # fmt: skip
         print("|---|---|---|---|---|---|")
         for c in convergence:
             label = c["schedule"].replace(" | ", ", ")

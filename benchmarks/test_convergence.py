@@ -1,9 +1,10 @@
-"""Convergence: outer iterations to reach 1e-2, 1e-4 and 1e-6 of the exact lexicographic answer.
+"""Convergence: outer iterations from which the error stays within 1e-2, 1e-4 and 1e-6 of the exact answer.
 
 Every reference case and seeded random 3-level QPs, for the paper's schedule and each schedule family lexalm
-ships, with (near) exact inner solves (LBFGS, float64). The iteration counts go to the benchmark's
-``extra_info`` (``benchmarks/run.py`` prints them); a run that does not get there within the budget says so.
-With ``--benchmark-disable`` (the CI smoke run) the budget is 5 outer iterations.
+ships, with (near) exact inner solves (LBFGS, float64), budget 1000; and :class:`lexalm.StagedALM` (penalty
+1e3, Newton inner solves, budget 100). The iteration counts go to the benchmark's ``extra_info``
+(``benchmarks/run.py`` prints them); a run that does not get there within the budget says so. With
+``--benchmark-disable`` (the CI smoke run) the budget is 5 outer iterations.
 """
 
 import sys
@@ -13,11 +14,13 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from problems import CASES, random_case, run_alm, soc_ball_case
+from problems import CASES, random_case, reached, run_alm, run_staged, soc_ball_case
 
 from lexalm import schedules as S
 
 BUDGET = 1000
+STAGED_BUDGET = 100
+STAGED = "staged, penalty 1e3"
 TOLS = (1e-2, 1e-4, 1e-6)
 
 
@@ -39,21 +42,24 @@ def families(levels: int) -> dict:
 PROBLEMS = {c.name: c for c in [*CASES, soc_ball_case()]}
 RUNS = [(name, label) for name, case in PROBLEMS.items() for label in families(case.num_levels)]
 RUNS += [(f"qp3-{seed}", label) for seed in range(3) for label in families(3)]
+RUNS += [(name, STAGED) for name in [*PROBLEMS, "qp3-0", "qp3-1", "qp3-2"]]
 
 
 @pytest.mark.parametrize("problem, schedule", RUNS, ids=[f"{p}:{s.split()[0]}" for p, s in RUNS])
 def test_convergence(benchmark, problem, schedule):
     case = PROBLEMS[problem] if problem in PROBLEMS else random_case(int(problem.split("-")[1]), 3)
-    budget = 5 if benchmark.disabled else BUDGET
-    sched = families(case.num_levels)[schedule]
+    budget = 5 if benchmark.disabled else STAGED_BUDGET if schedule == STAGED else BUDGET
     answer = torch.tensor(case.answer, dtype=torch.float64)
     errs: list[float] = []
 
     def run():
-        _, xs = run_alm(case, sched, budget)
+        if schedule == STAGED:
+            _, xs = run_staged(case, budget)
+        else:
+            _, xs = run_alm(case, families(case.num_levels)[schedule], budget)
         errs[:] = [float((x - answer).norm()) for x in xs]
 
     benchmark.group = "convergence"
     benchmark.pedantic(run, rounds=1, iterations=1)
-    hits = {f"{t:g}": next((i + 1 for i, e in enumerate(errs) if e <= t), f">{budget}") for t in TOLS}
+    hits = {f"{t:g}": reached(errs, t) or f">{budget}" for t in TOLS}
     benchmark.extra_info.update({"problem": problem, "schedule": schedule, "final_error": errs[-1], **hits})

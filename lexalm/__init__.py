@@ -9,6 +9,7 @@ from . import cones, functional, schedules
 from .alm import HierarchicalALM, OuterUpdate, ScheduleWarning
 from .block import ConstraintBlock
 from .report import BlockReport, LevelReport, Report
+from .staged import StagedALM
 
 __version__ = "0.1.0"
 
@@ -20,6 +21,7 @@ __all__ = [
     "OuterUpdate",
     "Report",
     "ScheduleWarning",
+    "StagedALM",
     "__version__",
     "cones",
     "functional",

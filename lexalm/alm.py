@@ -196,7 +196,7 @@ class HierarchicalALM(Optimizer):
             f"{n}(level={self._level[n]}, {self._blocks[n].cone!r}, penalty={self._schedule[n]!r})"
             for n in self._blocks
         )
-        return f"HierarchicalALM(outer_iteration={self._i}, blocks=[{blocks}], optimizer={self.optimizer!r})"
+        return f"{type(self).__name__}(outer_iteration={self._i}, blocks=[{blocks}], optimizer={self.optimizer!r})"
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -261,12 +261,10 @@ class HierarchicalALM(Optimizer):
         if self.check_values:
             for name, rows in parsed.items():
                 self._tables[name].check_values(rows)
-        total = objective
+        total = self._objective_term(objective)
         for name, rows in parsed.items():
-            table, block = self._tables[name], self._blocks[name]
-            table.allocate(rows.shape)
-            lam = table.gather(rows)
-            total = total + F.penalty_term(rows.c, lam, self._gamma[name], block.cone, block.reduction)
+            self._tables[name].allocate(rows.shape)
+            total = total + self._term(name, rows)
         return total
 
     def update_multipliers(self, residuals: Mapping[str, Residual]) -> None:
@@ -426,15 +424,28 @@ class HierarchicalALM(Optimizer):
                 )
         return {n: self._tables[n].parse(residuals[n]) for n in self._blocks if n in residuals}
 
-    def _evaluate(self, name: str, rows: Rows) -> tuple[Tensor, Tensor]:
-        """New multipliers of ``rows`` and their :func:`~lexalm.report.row_stats`, from the current state."""
+    # Hooks of the algorithm, overridden by variants (:class:`lexalm.staged.StagedALM`).
+    def _objective_term(self, objective: Tensor) -> Tensor:
+        return objective
+
+    def _term(self, name: str, rows: Rows) -> Tensor:
+        """A block's contribution to :meth:`lagrangian`."""
+        block = self._blocks[name]
+        lam = self._tables[name].gather(rows)
+        return F.penalty_term(rows.c, lam, self._gamma[name], block.cone, block.reduction)
+
+    def _evaluate(self, name: str, rows: Rows) -> tuple[Tensor, Tensor, Any]:
+        """New multipliers of ``rows``, their :func:`~lexalm.report.row_stats`, and anything else a variant stages."""
         block, gamma = self._blocks[name], self._gamma[name]
         lam = self._tables[name].gather(rows)
         with torch.no_grad():
             c = rows.c.detach()
             new = F.multiplier_update(c, lam, gamma, block.cone)
             stats = row_stats(block.cone.displacement(c), F.shift_estimate(c, lam, gamma, block.cone))
-        return new, stats
+        return new, stats, None
+
+    def _on_commit(self, extras: dict[str, list[tuple[Tensor | None, Any]]]) -> None:
+        """Called once an outer update's multipliers are written, before ``i`` advances."""
 
     def _penalties_at(self, i: int) -> dict[str, float]:
         return {n: evaluate(s, i, n) for n, s in self._schedule.items()}
@@ -487,7 +498,7 @@ class OuterUpdate:
     def __init__(self, alm: HierarchicalALM) -> None:
         self._alm = alm
         self._open = True
-        self._staged: dict[str, list[tuple[Tensor | None, Tensor]]] = {}
+        self._staged: dict[str, list[tuple[Tensor | None, Tensor, Any]]] = {}
         self._stats: dict[str, tuple[Tensor, int]] = {}
         self._seen: dict[str, Tensor] = {}
         self._shapes: dict[str, tuple[int, ...]] = {}
@@ -510,7 +521,7 @@ class OuterUpdate:
                 if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask
                     n = table.internal_shape(rows.shape)[0]
                     mask = torch.zeros(n, dtype=torch.bool, device=rows.c.device)
-                    for index, _ in self._staged[name]:
+                    for index, _, _ in self._staged[name]:
                         mask[slice(None) if index is None else index] = True
                 hit = mask if rows.index is None else mask[rows.index]
                 if bool(hit.any()):
@@ -518,8 +529,8 @@ class OuterUpdate:
                     raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
                 masks[name] = mask
         for name, rows in parsed.items():  # all checked: stage
-            new, stats = alm._evaluate(name, rows)
-            self._staged.setdefault(name, []).append((rows.index, new))
+            new, stats, extra = alm._evaluate(name, rows)
+            self._staged.setdefault(name, []).append((rows.index, new, extra))
             old = self._stats.get(name)
             count = rows.c.shape[0]
             self._stats[name] = (stats, count) if old is None else (merge_stats(old[0], stats), old[1] + count)
@@ -546,11 +557,12 @@ class OuterUpdate:
             table = alm._tables[name]
             table.allocate(self._shapes[name])
             assert table.values is not None
-            for index, new in chunks:
+            for index, new, _ in chunks:
                 if index is None:
                     table.values = new
                 else:
                     table.values.index_copy_(0, index, new)
+        alm._on_commit({n: [(index, extra) for index, _, extra in chunks] for n, chunks in self._staged.items()})
         alm._i += 1
         alm._set_penalties(gammas)
         alm._last = dict(self._stats)

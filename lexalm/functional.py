@@ -33,6 +33,7 @@ Reduction = Literal["mean", "sum"]
 __all__ = [
     "Reduction",
     "displacement",
+    "distance_term",
     "multiplier_update",
     "penalty_term",
     "row_norms",
@@ -93,6 +94,25 @@ def penalty_term(
     """
     r = c - cone.project(c - lam / gamma)
     value = 0.5 * gamma * r.square().sum() - (lam * r).sum()
+    if reduction == "mean":
+        value = value / max(c.shape[0], 1)
+    return value
+
+
+def distance_term(c: Tensor, weight: float | Tensor, cone: ConvexSet, reduction: Reduction = "sum") -> Tensor:
+    r"""The squared distance to the set, :math:`\frac{w}{2}\lVert c - P_{\mathcal K}(c)\rVert^2`, summed or averaged.
+
+    The objective of a stage of :class:`lexalm.StagedALM`: its minimizers share one
+    shift :math:`c - P_{\mathcal K}(c)`, the closest-feasible one. It is
+    :func:`penalty_term` at :math:`\lambda = 0`, :math:`\gamma = w`.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones, functional as F
+        >>> float(F.distance_term(torch.tensor([3.0, -1.0]), 2.0, cones.Nonpositive()))  # (2/2) 3^2
+        9.0
+    """
+    value = 0.5 * weight * cone.displacement(c).square().sum()
     if reduction == "mean":
         value = value / max(c.shape[0], 1)
     return value

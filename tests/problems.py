@@ -262,3 +262,62 @@ def random_case(seed: int, num_levels: int, n: int = 6) -> Case:
     x, viol = lexicographic(c, levels)
     xf, _ = lexicographic(c, levels, flat=True)
     return Case(f"qp{num_levels}-{seed}", c.tolist(), blocks, x.tolist(), viol, flat=xf.tolist())
+
+
+def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -> None:
+    """An exact inner solve for small problems: damped (semismooth) Newton on the Lagrangian as a function of x.
+
+    Minimum-norm steps (least squares) where the Hessian is singular, as on an objective-free stage of
+    :class:`lexalm.StagedALM`; Armijo backtracking. Stops when the gradient's largest entry is below 1e-12 (round-off
+    of float64 at penalties of 1e3), the Newton decrement is below 1e-24, or the line search finds no decrease.
+    """
+    from torch.func import grad, hessian
+
+    def f(v: Tensor) -> Tensor:
+        return alm.lagrangian(objective(case, v), residuals(case, v))
+
+    v = x.detach().clone()
+    for _ in range(iters):
+        g = grad(f)(v)
+        if float(g.abs().max()) < 1e-12:
+            break
+        step = -torch.linalg.lstsq(hessian(f)(v), g.unsqueeze(-1), rcond=None).solution.squeeze(-1)
+        slope = float(g @ step)
+        if not slope < 0:
+            step, slope = -g, -float(g @ g)
+        if -slope < 1e-24:  # the Newton decrement: nothing left to gain in float64
+            break
+        t, f0 = 1.0, float(f(v))
+        while t > 1e-12 and float(f(v + t * step)) > f0 + 1e-4 * t * slope + 1e-15 * abs(f0):
+            t *= 0.5
+        if t <= 1e-12:
+            break
+        v = v + t * step
+    with torch.no_grad():
+        x.copy_(v)
+
+
+def run_staged(case: Case, outer: int, **kwargs) -> tuple[HierarchicalALM, list[Tensor]]:
+    """:class:`lexalm.StagedALM` with exact (Newton) inner solves, float64; x after each outer iteration."""
+    from lexalm import StagedALM
+
+    x = torch.tensor(case.c, dtype=torch.float64).requires_grad_(True)
+    blocks = [
+        ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=torch.float64)
+        for k, b in enumerate(case.blocks)
+    ]
+    alm = StagedALM(torch.optim.SGD([x], lr=0.0), blocks, **kwargs)
+    xs = []
+    for _ in range(outer):
+        newton_solve(alm, case, x)
+        alm.update_multipliers(residuals(case, x.detach()))
+        xs.append(x.detach().clone())
+    return alm, xs
+
+
+def reached(errors: Sequence[float], tol: float) -> int | None:
+    """The first outer iteration (1-based) from which every error is at most ``tol``; None if the last is above."""
+    if not errors or errors[-1] > tol:
+        return None
+    above = [i for i, e in enumerate(errors) if e > tol]
+    return above[-1] + 2 if above else 1

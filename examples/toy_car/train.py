@@ -22,7 +22,7 @@ from tensordict import TensorDict
 from torch import nn
 from tqdm.auto import tqdm
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules
+from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
 
 from .config import Config
 from .constraints import braking_residual, total_acc_residual
@@ -37,7 +37,13 @@ HIERARCHICAL_SCHEDULES = {
     "polynomial": (schedules.Polynomial(15.0, 1), schedules.Harmonic(5.0)),
     "polynomial2": (schedules.Polynomial(15.0, 2), schedules.Constant(5.0)),
     "geometric": (schedules.Geometric(15.0, 1.5, cap=1e4), schedules.Constant(5.0)),
+    "staged": (None, None),  # lexalm.StagedALM with STAGED below
 }
+# StagedALM for the toy car: B's penalty as the paper's, A's squared distance weighed as A's first penalty, the
+# behaviour-cloning loss kept in the stages (a network with the objective off would forget its task), and
+# stages ended by count, since Adam's inner solves never settle to a tolerance: 2 outer iterations for B's shift,
+# 5 for A's, the rest of the budget on the shifted problem.
+STAGED = {"penalty": 15.0, "distance_weight": 5.0, "objective_weight": 1.0, "max_stage_iterations": [2, 5]}
 
 
 def mlp(hidden: tuple[int, ...]) -> nn.Sequential:
@@ -163,7 +169,11 @@ def train(
     device = act.device
     policy = Policy(tc.hidden, act.mean(0), act.std(0)).to(device)
     opt = torch.optim.Adam(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    alm = HierarchicalALM(opt, make_blocks(method, data, cfg), check_schedules=method != "flat")
+    blocks = make_blocks(method, data, cfg)
+    if method == "hierarchical" and tc.schedule == "staged":
+        alm: HierarchicalALM = StagedALM(opt, blocks, **STAGED)
+    else:
+        alm = HierarchicalALM(opt, blocks, check_schedules=method != "flat")
     with_b = any(b.name == "pedestrian" for b in alm.blocks)
     # in-memory copies of what a step reads: indexing memmaps of every key costs more than the step
     train_td = data.td.select("observation", "state", "action", "d_ped").clone()

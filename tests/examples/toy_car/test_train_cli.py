@@ -87,7 +87,18 @@ def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
     for name, (gamma_b, gamma_a) in HIERARCHICAL_SCHEDULES.items():
         cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule=name))
         blocks = {b.name: b for b in make_blocks("hierarchical", data, cfg)}
+        if name == "staged":  # one constant penalty, given to StagedALM
+            assert blocks["pedestrian"].penalty is None and blocks["total_acc"].penalty is None
+            continue
         assert blocks["pedestrian"].penalty(3) == gamma_b(3) and blocks["total_acc"].penalty(3) == gamma_a(3)
+    from examples.toy_car.train import STAGED
+    from lexalm import StagedALM
+
+    staged = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule="staged", outer=4))
+    _, alm, hist = train("hierarchical", data, staged, seed=0, progress=False)
+    first = STAGED["max_stage_iterations"][0]  # B's stage ends by count (A's may settle early on tiny data)
+    assert isinstance(alm, StagedALM) and alm.stage_ends[0] == first
+    assert alm.penalty("total_acc") == STAGED["penalty"] and len(hist) == 4
     with pytest.raises(ValueError, match="schedule must be one of"):
         make_blocks(
             "hierarchical", data, dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule="x"))

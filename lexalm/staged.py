@@ -1,0 +1,303 @@
+r"""StagedALM: the lexicographic answer level by level, through frozen closest-feasible shifts.
+
+The accelerated variant of :class:`~lexalm.HierarchicalALM`. With penalty ratios alone
+the distance to the lexicographic answer tracks :math:`\nu\,\gamma_{low}/\gamma_{high}`,
+so 1e-6 needs ratios of 1e-6 or thousands of outer iterations. Here every stage is a
+*feasible* problem, which the ALM solves at its usual rate with one constant penalty.
+Stage :math:`m` (levels numbered from 0, the highest priority) finds level :math:`m`'s
+optimal shift:
+
+.. math::
+    \min_u\; \omega f(u) + \frac{w}{2}\sum_{b\in m} \operatorname{dist}^2\bigl(C_b(u), \mathcal K_b\bigr)
+    \quad\text{s.t.}\quad C_b(u) - \hat s_b \in \mathcal K_b \;\text{ for the blocks of levels } < m,
+
+the constraints by the ALM with penalty :math:`\gamma`. Its solutions all share one shift
+:math:`s_b = C_b(u) - P_{\mathcal K_b}(C_b(u))` (the closest-feasible shift of the level given
+the ones above: the minimum-norm point of a convex set). When that estimate stops changing
+(by at most ``tol`` between outer iterations, the shifted constraints within ``tol``), it
+is frozen as :math:`\hat s_b` and the next stage begins. The last stage, :math:`m = N`, is
+the ALM on :math:`\min f` subject to every level shifted by its frozen shift: a feasible
+problem whose solution is the lexicographic answer when the shifts are exact.
+
+With ``objective_weight`` :math:`\omega = 0` (the default) a stage's shift is exact; a
+positive :math:`\omega` keeps the objective in play during the stages (useful when the
+inner solves are a few steps of Adam on a network that should not forget its task) at the
+price of an :math:`O(\omega/w)` error in the shifts.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import replace
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.optim import Optimizer
+
+from . import functional as F
+from .alm import HierarchicalALM
+from .block import ConstraintBlock
+from .multipliers import MultiplierTable, Rows
+from .report import row_stats
+from .schedules import Constant
+
+__all__ = ["StagedALM"]
+
+
+class StagedALM(HierarchicalALM):
+    r"""Level-by-level shifts, then the shifted problem: the lexicographic answer in tens of outer iterations.
+
+    The user's loop is the same as for :class:`~lexalm.HierarchicalALM` (minimize
+    :meth:`lagrangian`, then :meth:`update_multipliers` or :meth:`outer_update`);
+    what the Lagrangian contains changes with :attr:`stage` (see the module text).
+
+    Args:
+        optimizer: The base optimizer.
+        blocks: The constraint blocks; their ``penalty`` must be ``None`` (one
+            constant ``penalty`` serves every shifted constraint).
+        penalty: :math:`\gamma`, the ALM penalty of the shifted constraints.
+        distance_weight: :math:`w`, the weight of the current stage's squared distance.
+            The ALM's linear rate on a stage is about :math:`w/(w+\gamma)`.
+        objective_weight: :math:`\omega`, the objective's weight during stages
+            ``0..N-1`` (1 in the last stage).
+        tol: A stage ends when its shift estimate changed by at most ``tol`` (max
+            abs over rows) since the last outer update and the shifted constraints
+            above it are within ``tol``.
+        max_stage_iterations: End a stage after this many outer iterations
+            whatever ``tol`` says: an int, or one per level (for inexact inner
+            solves, which never settle to ``tol``).
+        **kwargs: As for :class:`~lexalm.HierarchicalALM` (``device``,
+            ``multipliers``, ``feasibility_tol``, ``check_values``).
+
+    Example:
+        Case 7 of the reference cases: :math:`x_0+x_1\ge 2` over
+        :math:`(x_0+x_1\le 0,\ x_2\le -1)`, objective :math:`\tfrac12\lVert x-(1,2,3)\rVert^2`;
+        the answer is :math:`(0.5, 1.5, -1)`.
+
+        >>> import torch
+        >>> from lexalm import ConstraintBlock, StagedALM, cones
+        >>> x = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64, requires_grad=True)
+        >>> alm = StagedALM(torch.optim.LBFGS([x], max_iter=200, line_search_fn="strong_wolfe",
+        ...                                   tolerance_grad=1e-12, tolerance_change=1e-15), [
+        ...     ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=torch.float64),
+        ...     ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=torch.float64)])
+        >>> def residuals(x):
+        ...     return {"high": (x[0] + x[1] - 2).reshape(1), "low": torch.stack([x[0] + x[1], x[2] + 1])}
+        >>> def closure():
+        ...     alm.zero_grad()
+        ...     loss = alm.lagrangian(0.5 * (x - torch.tensor([1.0, 2.0, 3.0])).square().sum(), residuals(x))
+        ...     loss.backward()
+        ...     return loss
+        >>> for _ in range(15):
+        ...     _ = alm.step(closure)
+        ...     alm.update_multipliers(residuals(x.detach()))
+        >>> alm.stage, [round(v, 6) for v in x.tolist()], [round(v, 6) for v in alm.shift("low").tolist()]
+        (2, [0.5, 1.5, -1.0], [2.0, 0.0])
+    """
+
+    def __init__(
+        self,
+        optimizer: Optimizer,
+        blocks: Iterable[ConstraintBlock],
+        *,
+        penalty: float = 1e3,
+        distance_weight: float = 1.0,
+        objective_weight: float = 0.0,
+        tol: float = 1e-9,
+        max_stage_iterations: int | Sequence[int] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        blocks = tuple(blocks)
+        for b in blocks:
+            if isinstance(b, ConstraintBlock) and b.penalty is not None:
+                raise ValueError(
+                    f"block {b.name!r}: StagedALM uses one constant penalty (penalty=) for every shifted constraint; "
+                    "leave the block's penalty unset"
+                )
+        for name, value in (("penalty", penalty), ("distance_weight", distance_weight), ("tol", tol)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        omega = objective_weight
+        if not (isinstance(omega, (int, float)) and math.isfinite(omega) and omega >= 0):
+            raise ValueError(f"objective_weight must be finite and >= 0, got {objective_weight!r}")
+        constant = Constant(float(penalty))
+        super().__init__(
+            optimizer,
+            [replace(b, penalty=constant) if isinstance(b, ConstraintBlock) else b for b in blocks],
+            check_schedules=False,
+            **kwargs,
+        )
+        levels = len(self.levels)
+        if max_stage_iterations is None or isinstance(max_stage_iterations, int):
+            caps = [max_stage_iterations] * levels
+        else:
+            caps = list(max_stage_iterations)
+            if len(caps) != levels:
+                raise ValueError(f"max_stage_iterations gives {len(caps)} values for {levels} levels")
+        if any(c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1) for c in caps):
+            raise ValueError(f"max_stage_iterations must be positive ints, got {max_stage_iterations!r}")
+        self.distance_weight = float(distance_weight)
+        self.objective_weight = float(objective_weight)
+        self.tol = float(tol)
+        self._caps: list[int | None] = caps
+        self._stage = 0
+        self._stage_ends: list[int] = []
+        self._change = math.inf
+        self._shifts = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # frozen shifts ŝ
+        self._estimates = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # the stage's latest
+        self._estimated = False  # whether the current stage has an estimate yet
+
+    # ------------------------------------------------------------------ accessors
+    @property
+    def stage(self) -> int:
+        """The level whose shift is being found; ``len(levels)`` in the last (shifted-problem) stage."""
+        return self._stage
+
+    @property
+    def stage_ends(self) -> list[int]:
+        """The outer iteration at which each finished stage ended."""
+        return list(self._stage_ends)
+
+    def shift(self, name: str) -> Tensor:
+        """A block's frozen shift :math:`\\hat s` (zeros until its level's stage ends), in the block's shape."""
+        table = self._shifts[self._known(name)]
+        if table.values is None:
+            raise RuntimeError(f"block {name!r}: its shape is not known yet (no residual given, no shape=)")
+        return table.external().clone()
+
+    def to(self, device: torch.device | str) -> StagedALM:
+        super().to(device)
+        for table in (*self._shifts.values(), *self._estimates.values()):
+            table.device = self._device
+            if table.values is not None:
+                table.values = table.values.to(self._device)
+        return self
+
+    # ------------------------------------------------------------------ the algorithm's pieces
+    def _objective_term(self, objective: Tensor) -> Tensor:
+        return objective if self._stage == len(self.levels) else self.objective_weight * objective
+
+    def _term(self, name: str, rows: Rows) -> Tensor:
+        level, block = self._level[name], self._blocks[name]
+        if level < self._stage:
+            self._shifts[name].allocate(rows.shape)
+            c = rows.c - self._shifts[name].gather(rows)
+            lam = self._tables[name].gather(rows)
+            return F.penalty_term(c, lam, self._gamma[name], block.cone, block.reduction)
+        if level == self._stage:
+            return F.distance_term(rows.c, self.distance_weight, block.cone, block.reduction)
+        return rows.c.new_zeros(())
+
+    def _evaluate(self, name: str, rows: Rows) -> tuple[Tensor, Tensor, Any]:
+        """Multipliers of the shifted constraints above the stage, the stage's shift estimate, stats of the shift."""
+        level, block, gamma = self._level[name], self._blocks[name], self._gamma[name]
+        lam = self._tables[name].gather(rows)
+        with torch.no_grad():
+            c = rows.c.detach()
+            violation = block.cone.displacement(c)
+            if level < self._stage:
+                self._shifts[name].allocate(rows.shape)
+                s = self._shifts[name].gather(rows)
+                new = F.multiplier_update(c - s, lam, gamma, block.cone)
+                left = F.shift_estimate(c - s, lam, gamma, block.cone)  # what the shifted constraint still misses
+                return new, row_stats(violation, s + left), ("residual", _max_abs(left))
+            if level == self._stage:
+                table = self._estimates[name]
+                table.allocate(rows.shape)
+                change = _max_abs(violation - table.gather(rows)) if self._estimated else math.inf
+                return lam, row_stats(violation, violation), ("estimate", violation, change)
+            return lam, row_stats(violation, violation), None
+
+    def _on_commit(self, extras: dict[str, list[tuple[Tensor | None, Any]]]) -> None:
+        worst = 0.0
+        for name, chunks in extras.items():
+            for index, extra in chunks:
+                if extra is None:
+                    continue
+                if extra[0] == "residual":
+                    worst = max(worst, extra[1])
+                else:
+                    _, estimate, change = extra
+                    table = self._estimates[name]
+                    if index is None:
+                        table.values = estimate.clone()
+                    else:
+                        table.values.index_copy_(0, index, estimate)  # type: ignore[union-attr]
+                    worst = max(worst, change)
+        if self._stage == len(self.levels):
+            return
+        self._estimated = True
+        self._change = worst
+        cap = self._caps[self._stage]
+        ran = self._i + 1 - (self._stage_ends[-1] if self._stage_ends else 0)
+        if worst <= self.tol or (cap is not None and ran >= cap):
+            for name in self.levels[self._stage]:
+                estimate = self._estimates[name].values
+                assert estimate is not None
+                self._shifts[name].allocate(self._estimates[name].shape)  # type: ignore[arg-type]
+                self._shifts[name].values = estimate.clone()
+                self._estimates[name].values = None
+            self._stage += 1
+            self._stage_ends.append(self._i + 1)
+            self._estimated = False
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """:meth:`HierarchicalALM.state_dict` plus the stage, its history and the shift tables."""
+        state = super().state_dict()
+
+        def dump(tables: dict[str, MultiplierTable]) -> dict[str, Tensor | None]:
+            return {n: None if t.values is None else t.external().clone() for n, t in tables.items()}
+
+        state["stages"] = {
+            "stage": self._stage,
+            "stage_ends": list(self._stage_ends),
+            "estimated": self._estimated,
+            "shifts": dump(self._shifts),
+            "estimates": dump(self._estimates),
+        }
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`; the stage part is checked before anything is written."""
+        stages = state_dict.get("stages") if isinstance(state_dict, dict) else None
+        keys = {"stage", "stage_ends", "estimated", "shifts", "estimates"}
+        if not isinstance(stages, dict) or not keys <= set(stages):
+            raise ValueError("not a StagedALM state dict (no complete 'stages' entry)")
+        stage = stages["stage"]
+        if isinstance(stage, bool) or not isinstance(stage, int) or not 0 <= stage <= len(self.levels):
+            raise ValueError(f"state dict stage must be an int in [0, {len(self.levels)}], got {stage!r}")
+        if len(stages["stage_ends"]) != stage:
+            raise ValueError(f"state dict has {len(stages['stage_ends'])} stage ends for stage {stage}")
+        loaded = {}
+        for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
+            saved = dict(stages[key])
+            if set(saved) != set(tables):
+                raise ValueError(f"state dict {key} are for blocks {sorted(saved)}, this StagedALM's: {sorted(tables)}")
+            loaded[key] = {n: _checked(tables[n], v, key) for n, v in saved.items()}
+        super().load_state_dict(state_dict)
+        for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
+            for n, values in loaded[key].items():
+                tables[n].values = values
+                if values is not None:
+                    tables[n].shape = self._tables[n].shape
+        self._stage, self._stage_ends = stage, [int(e) for e in stages["stage_ends"]]
+        self._estimated, self._change = bool(stages["estimated"]), math.inf
+
+
+def _checked(table: MultiplierTable, value: Tensor | None, key: str) -> Tensor | None:
+    if value is None:
+        return None
+    where = f"block {table.block.name!r}"
+    if not isinstance(value, Tensor) or not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{where}: saved {key} must be a finite tensor")
+    if table.shape is not None and tuple(value.shape) != table.shape:
+        raise ValueError(f"{where}: saved {key} have shape {tuple(value.shape)}, the block has {table.shape}")
+    internal = table.internal_shape(tuple(value.shape))
+    return value.to(device=table.device, dtype=table.block.dtype).reshape(internal).clone()
+
+
+def _max_abs(t: Tensor) -> float:
+    return float(t.abs().max()) if t.numel() else 0.0

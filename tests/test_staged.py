@@ -1,0 +1,241 @@
+"""StagedALM against exact lexicographic answers: 1e-6 within 100 outer iterations, every penalty 1e3.
+
+Exact inner solves by Newton's method (``problems.newton_solve``), float64, the sum form. References: the cases
+of ``problems.py`` (hand-derived, cross-checked by cvxpy in test_convergence.py), seeded random 3-level QPs
+(cvxpy level by level), and a second-order-cone case with a closed-form answer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from problems import CASE, CASES, Block, Case, objective, reached, residuals, run_staged, soc_ball_case
+
+from lexalm import ConstraintBlock, StagedALM, cones
+
+pytestmark = pytest.mark.convergence
+
+F64 = torch.float64
+REGULAR = [c for c in CASES if c.name != "4"]  # case 4: see test_tangent_balls_are_slow below
+
+
+def cylinder_case() -> Case:
+    """Level 0: the unit disk in (x1, x2), as a second-order cone (1, x1, x2); level 1: x0 >= 2 and x0 <= 0.
+
+    Objective 0.5||x - (3, 2, 0)||^2. Level 1 takes its closest-feasible shift on x0 alone (x0 = 1, both rows
+    violated by 1), and (x1, x2) is the projection of (2, 0) onto the disk: the answer is (1, 1, 0), with the
+    disk active and a regular multiplier (unlike two tangent balls).
+    """
+
+    def disk(x):
+        return torch.cat([torch.ones(1, dtype=x.dtype), x[1:]])
+
+    return Case(
+        "cylinder-soc",
+        [3.0, 2.0, 0.0],
+        [
+            Block(0, cones.SecondOrder(), disk, (3,)),
+            Block(1, cones.Nonnegative(), lambda x: (x[0] - 2).reshape(1), (1,)),
+            Block(1, cones.Nonpositive(), lambda x: x[0].reshape(1), (1,)),
+        ],
+        [1.0, 1.0, 0.0],
+        [0.0, math.sqrt(2)],
+    )
+
+
+def errors(case, xs):
+    answer = torch.tensor(case.answer, dtype=F64)
+    return [float((x - answer).norm()) for x in xs]
+
+
+def level_shift_norms(alm, case):
+    out = [0.0] * case.num_levels
+    for k, b in enumerate(case.blocks):
+        out[b.level] += float(alm.shift(f"b{k}").square().sum())
+    return [math.sqrt(v) for v in out]
+
+
+def random_cases():
+    from problems import random_case
+
+    return [random_case(seed, 3) for seed in range(5)]
+
+
+@pytest.mark.parametrize("case", [*REGULAR, cylinder_case()], ids=[*(c.name for c in REGULAR), "cylinder-soc"])
+def test_reference_cases_reach_1e_6_within_30_outer_iterations(case):
+    alm, xs = run_staged(case, 30)
+    errs = errors(case, xs)
+    first = reached(errs, 1e-6)
+    assert first is not None and first <= 30, errs[-5:]
+    assert max(errs[first - 1 :]) <= 1e-6
+    assert alm.stage == case.num_levels  # every level's shift is frozen
+    assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=1e-8)
+    assert all(alm.penalty(f"b{k}") <= 1e4 for k in range(len(case.blocks)))
+
+
+def test_case_7_does_not_land_on_the_flat_compromise():
+    case = CASE["7"]
+    _, xs = run_staged(case, 20)
+    assert float((xs[-1] - torch.tensor(case.flat, dtype=F64)).norm()) > 0.7  # sqrt(1/2) away
+
+
+@pytest.mark.parametrize("case", random_cases(), ids=lambda c: c.name)
+def test_random_three_level_qps_reach_1e_6_within_100(case):
+    alm, xs = run_staged(case, 50)  # the target is 100; they all get there within 45 (and stay to 50)
+    errs = errors(case, xs)
+    first = reached(errs, 1e-6)
+    assert first is not None and first <= 45, f"error {errs[-1]:.2e} after 50"
+    assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=1e-6)
+
+
+@pytest.mark.parametrize("case", [CASE["4"], soc_ball_case()], ids=["4", "4-soc"])
+def test_tangent_balls_are_slow(case):
+    """What StagedALM does not do: when the lexicographic set is a tangency point (two balls touching), the
+    shifted problem has no Lagrange multipliers and its ALM is sublinear. The stage's shift is still exact and
+    the stage's solution is the answer; the last stage then drifts away by about 1e-2 (measured)."""
+    alm, xs = run_staged(case, 100)
+    errs = errors(case, xs)
+    end_of_stage_1 = alm.stage_ends[1]
+    assert errs[end_of_stage_1 - 1] <= 1e-6  # the level-1 stage's solution is the answer
+    assert level_shift_norms(alm, case)[1] == pytest.approx(case.residuals[1], abs=1e-6)
+    assert 1e-4 < errs[-1] < 0.1  # the documented weakness; a fix would make this fail, on purpose
+
+
+def test_max_stage_iterations_forces_the_stages():
+    case = CASE["7"]
+    alm, _ = run_staged(case, 7, max_stage_iterations=2, tol=1e-300)
+    assert alm.stage_ends == [2, 4] and alm.stage == 2
+    alm, _ = run_staged(case, 7, max_stage_iterations=[1, 3], tol=1e-300)
+    assert alm.stage_ends == [1, 4]
+
+
+def test_report_says_which_level_is_infeasible_and_by_how_much():
+    case = CASE["7"]
+    alm, _ = run_staged(case, 15)
+    rep = alm.report()
+    assert [lv.status for lv in rep] == ["feasible", "infeasible"]
+    assert rep.levels[1].shift_norm == pytest.approx(2.0, abs=1e-8)
+
+
+def test_objective_weight_trades_exactness_for_the_objective():
+    """omega > 0 keeps the objective in the stages, and the shift carries an O(omega / w) error. Case 7's stage 1
+    minimizes omega/2 (x2 - 3)^2 + w/2 (x2 + 1)^2 in x2: its shift x2 + 1 is 4 omega / (omega + w), not 0."""
+    case = CASE["7"]
+    for omega in (0.1, 0.01):
+        alm, _ = run_staged(case, 12, objective_weight=omega)
+        assert alm.stage == 2
+        assert float(alm.shift("b1")[1]) == pytest.approx(4 * omega / (omega + 1.0), abs=1e-8)
+        assert float(alm.shift("b1")[0]) == pytest.approx(2.0, abs=1e-8)  # the x0 + x1 row is unaffected
+
+
+def _problem(dtype=F64):
+    x = torch.tensor([1.0, 2.0, 3.0], dtype=dtype, requires_grad=True)
+    blocks = [
+        ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=dtype),
+        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=dtype),
+    ]
+    return x, blocks
+
+
+def test_bad_arguments_name_what_is_wrong():
+    x, blocks = _problem()
+    opt = torch.optim.SGD([x], lr=0.1)
+    with pytest.raises(ValueError, match=r"block 'high'.*penalty"):
+        StagedALM(opt, [ConstraintBlock("high", cones.Zero(), penalty=3.0), blocks[1]])
+    with pytest.raises(ValueError, match="penalty must be positive"):
+        StagedALM(opt, blocks, penalty=0.0)
+    with pytest.raises(ValueError, match="objective_weight"):
+        StagedALM(opt, blocks, objective_weight=-1.0)
+    with pytest.raises(ValueError, match="3 values for 2 levels"):
+        StagedALM(opt, blocks, max_stage_iterations=[1, 2, 3])
+    with pytest.raises(ValueError, match="positive ints"):
+        StagedALM(opt, blocks, max_stage_iterations=0)
+
+
+def test_checkpoint_mid_stage_resumes_exactly():
+    case = CASE["7"]
+    full, xs_full = run_staged(case, 12)
+    alm, xs = run_staged(case, 4)
+    assert alm.stage == 0 or alm.stage < 2  # mid-run
+    state = alm.state_dict()
+    x = xs[-1].clone().requires_grad_(True)
+    resumed = StagedALM(torch.optim.SGD([x], lr=0.0), [ConstraintBlock(b.name, b.cone, priority=b.priority,
+                        shape=b.shape, reduction="sum", dtype=F64) for b in alm.blocks])  # fmt: skip
+    resumed.load_state_dict(state)
+    from problems import newton_solve
+
+    for _ in range(8):
+        newton_solve(resumed, case, x)
+        resumed.update_multipliers(residuals(case, x.detach()))
+    assert resumed.stage_ends == full.stage_ends
+    assert torch.allclose(x.detach(), xs_full[-1], atol=1e-12, rtol=0)
+    assert torch.allclose(resumed.shift("b1"), full.shift("b1"), atol=1e-12, rtol=0)
+
+
+def test_a_bad_checkpoint_changes_nothing():
+    case = CASE["7"]
+    alm, _ = run_staged(case, 8)
+    before = (alm.stage, alm.stage_ends, alm.shift("b1"), alm.multipliers("b0"), alm.outer_iteration)
+    state = alm.state_dict()
+    bad = {**state, "stages": {**state["stages"], "shifts": {"b0": torch.zeros(1), "b1": torch.full((2,), math.nan)}}}
+    with pytest.raises(ValueError, match=r"block 'b1'.*finite"):
+        alm.load_state_dict(bad)
+    with pytest.raises(ValueError, match="not a StagedALM state dict"):
+        alm.load_state_dict({k: v for k, v in state.items() if k != "stages"})
+    after = (alm.stage, alm.stage_ends, alm.shift("b1"), alm.multipliers("b0"), alm.outer_iteration)
+    assert before[:2] == after[:2] and before[4] == after[4]
+    assert torch.equal(before[2], after[2]) and torch.equal(before[3], after[3])
+
+
+def test_chunked_indexed_update_equals_one_update():
+    """Indexed rows given in two chunks: the same multipliers, estimates and stage ends as one full update."""
+
+    def run(chunked):
+        torch.manual_seed(0)
+        target = torch.randn(6, dtype=F64)
+        x = target.clone().requires_grad_(True)
+        blocks = [
+            ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(6,), dtype=F64),  # x <= 0.5
+            ConstraintBlock("floor", cones.Nonnegative(), priority=1, shape=(6,), dtype=F64),  # x >= 1
+        ]
+        alm = StagedALM(torch.optim.LBFGS([x], max_iter=200, line_search_fn="strong_wolfe", tolerance_grad=1e-13,
+                                          tolerance_change=1e-16), blocks)  # fmt: skip
+
+        def res(v):
+            return {"cap": v - 0.5, "floor": v - 1.0}
+
+        def closure():
+            alm.zero_grad()
+            loss = alm.lagrangian(0.5 * (x - target).square().sum(), res(x))
+            loss.backward()
+            return loss
+
+        for _ in range(12):
+            alm.step(closure)
+            r = res(x.detach())
+            if chunked:
+                lo, hi = torch.arange(0, 4), torch.arange(4, 6)
+                with alm.outer_update() as u:
+                    u.add({"cap": (r["cap"][lo], lo), "floor": (r["floor"][lo], lo)})
+                    u.add({"cap": (r["cap"][hi], hi), "floor": (r["floor"][hi], hi)})
+            else:
+                alm.update_multipliers(r)
+        return alm, x.detach()
+
+    one, x1 = run(False)
+    two, x2 = run(True)
+    assert one.stage_ends == two.stage_ends and one.stage == 2
+    assert torch.allclose(x1, x2, atol=1e-10) and torch.allclose(x1, torch.full((6,), 0.5, dtype=F64), atol=1e-6)
+    assert torch.allclose(one.shift("floor"), two.shift("floor"), atol=1e-10)
+    assert torch.allclose(one.shift("floor"), torch.full((6,), -0.5, dtype=F64), atol=1e-8)
+
+
+def test_objective_is_ignored_only_before_the_last_stage():
+    x, blocks = _problem()
+    alm = StagedALM(torch.optim.SGD([x], lr=0.1), blocks)
+    res = {"high": (x[0] + x[1] - 2).reshape(1), "low": torch.stack([x[0] + x[1], x[2] + 1])}
+    value = alm.lagrangian(objective(CASE["7"], x), res)
+    # stage 0: only the top level's squared distance, 0.5 * dist^2 = 0 at x0 + x1 = 3 >= 2
+    assert float(value.detach()) == 0.0
