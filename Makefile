@@ -7,7 +7,7 @@ $(PY):
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q $(TORCH)
 
-.PHONY: demo quickstart test lint convergence docs bench bench-smoke
+.PHONY: demo quickstart test lint convergence docs bench bench-smoke bench-dist
 demo: $(PY)  # the main job: the toy-car comparison, quick preset (about 5 minutes on 2 CPU cores)
 	$(PY) -m pip install -q -e ".[examples]"
 	$(PY) -m examples.toy_car --preset quick --out toy_car_results
@@ -27,7 +27,7 @@ lint: $(PY)
 
 convergence: $(PY)
 	$(PY) -m pip install -q -e ".[test]"
-	$(PY) examples/reference_cases.py
+	$(PY) tests/convergence_table.py --outer 1000
 
 docs: $(PY)  # html (tutorials executed) and doctest, failing on any warning
 	$(PY) -m pip install -q -e ".[docs]"
@@ -41,3 +41,9 @@ bench: $(PY)  # the table of benchmarks/README.md
 bench-smoke: $(PY)  # every benchmark once, untimed, so that they cannot rot
 	$(PY) -m pip install -q -e ".[bench]"
 	$(PY) -m pytest benchmarks -q --benchmark-disable
+	OMP_NUM_THREADS=1 $(PY) -m torch.distributed.run --nproc_per_node 2 benchmarks/distributed_sync.py > /dev/null
+
+bench-dist: $(PY)  # the sync cost of docs/source/distributed.rst: 320,000 rows, 2 gloo ranks
+	$(PY) -m pip install -q -e ".[bench]"
+	OMP_NUM_THREADS=1 $(PY) -m torch.distributed.run --nproc_per_node 2 benchmarks/distributed_sync.py \
+		| tee benchmarks/distributed_sync.txt

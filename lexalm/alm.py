@@ -24,6 +24,7 @@ from torch.optim import Optimizer
 from . import functional as F
 from .block import ConstraintBlock
 from .cones import Cone
+from .distributed import resolve
 from .multipliers import MultiplierTable, Residual, Rows
 from .report import BlockReport, LevelReport, Report, merge_stats, row_stats
 from .schedules import Schedule, check_hierarchy, default_schedules, evaluate
@@ -83,6 +84,10 @@ class HierarchicalALM(Optimizer):
             device at every step. :meth:`update_multipliers` always checks.
         check_schedules: Warn (:class:`ScheduleWarning`) when the schedules
             contradict the theory over a long horizon.
+        process_group: ``"auto"`` (default): synchronize over the default
+            ``torch.distributed`` group when one is initialized with more than
+            one rank; ``None``: never; or a ``ProcessGroup``. See
+            :mod:`lexalm.distributed` for what is synchronized when.
 
     Example:
         >>> import torch
@@ -110,6 +115,7 @@ class HierarchicalALM(Optimizer):
         feasibility_tol: float = 1e-3,
         check_values: bool = False,
         check_schedules: bool = True,
+        process_group: Any = "auto",
     ) -> None:
         if not isinstance(optimizer, Optimizer):
             raise TypeError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
@@ -128,6 +134,7 @@ class HierarchicalALM(Optimizer):
         if not (feasibility_tol > 0):
             raise ValueError(f"feasibility_tol must be positive, got {feasibility_tol!r}")
 
+        self._sync = resolve(process_group)
         self.optimizer = optimizer
         self.feasibility_tol = float(feasibility_tol)
         self.check_values = bool(check_values)
@@ -264,6 +271,8 @@ class HierarchicalALM(Optimizer):
         total = self._objective_term(objective)
         for name, rows in parsed.items():
             self._tables[name].allocate(rows.shape)
+            if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
+                rows = Rows(self._sync.mean(rows.c), None, rows.shape)
             total = total + self._term(name, rows)
         return total
 
@@ -498,8 +507,7 @@ class OuterUpdate:
     def __init__(self, alm: HierarchicalALM) -> None:
         self._alm = alm
         self._open = True
-        self._staged: dict[str, list[tuple[Tensor | None, Tensor, Any]]] = {}
-        self._stats: dict[str, tuple[Tensor, int]] = {}
+        self._staged: dict[str, list[Rows]] = {}
         self._seen: dict[str, Tensor] = {}
         self._shapes: dict[str, tuple[int, ...]] = {}
 
@@ -521,52 +529,69 @@ class OuterUpdate:
                 if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask
                     n = table.internal_shape(rows.shape)[0]
                     mask = torch.zeros(n, dtype=torch.bool, device=rows.c.device)
-                    for index, _, _ in self._staged[name]:
-                        mask[slice(None) if index is None else index] = True
+                    for earlier in self._staged[name]:
+                        mask[slice(None) if earlier.index is None else earlier.index] = True
                 hit = mask if rows.index is None else mask[rows.index]
                 if bool(hit.any()):
                     first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
                     raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
                 masks[name] = mask
         for name, rows in parsed.items():  # all checked: stage
-            new, stats, extra = alm._evaluate(name, rows)
-            self._staged.setdefault(name, []).append((rows.index, new, extra))
-            old = self._stats.get(name)
-            count = rows.c.shape[0]
-            self._stats[name] = (stats, count) if old is None else (merge_stats(old[0], stats), old[1] + count)
+            self._staged.setdefault(name, []).append(Rows(rows.c.detach(), rows.index, rows.shape))
             self._shapes[name] = rows.shape
             if name in masks:
                 masks[name][slice(None) if rows.index is None else rows.index] = True
                 self._seen[name] = masks[name]
 
     def commit(self) -> None:
-        """Write every staged row, advance the counter, compute the next penalties."""
+        """Evaluate the staged rows, write them, advance the counter, compute the next penalties.
+
+        Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
+        blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
+        """
         if not self._open:
             raise RuntimeError("this outer update is closed")
-        alm = self._alm
+        self._open = False
+        alm, sync = self._alm, self._alm._sync
         missing = [n for n in alm._blocks if n not in self._staged]
         if missing:
-            self._open = False
             raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
-        try:
-            gammas = alm._penalties_at(alm._i + 1)
-        except ValueError:
-            self._open = False
-            raise
+        gammas = alm._penalties_at(alm._i + 1)
+        if sync is not None:
+            sync.check_same(sorted((n, self._shapes[n], chunks[0].index is None) for n, chunks in self._staged.items()))
+        tables: dict[str, Tensor] = {}
+        stats: dict[str, tuple[Tensor, int]] = {}
+        extras: dict[str, list[tuple[Tensor | None, Any]]] = {}
         for name, chunks in self._staged.items():
             table = alm._tables[name]
             table.allocate(self._shapes[name])
             assert table.values is not None
-            for index, new, _ in chunks:
-                if index is None:
-                    table.values = new
+            values, written = table.values, []
+            for rows in chunks:
+                if sync is not None and rows.index is None:
+                    rows = Rows(sync.mean_(rows.c.clone()), None, rows.shape)
+                new, st, extra = alm._evaluate(name, rows)
+                extras.setdefault(name, []).append((rows.index, extra))
+                old = stats.get(name)
+                count = rows.c.shape[0]
+                stats[name] = (st, count) if old is None else (merge_stats(old[0], st), old[1] + count)
+                if rows.index is None:
+                    values = new
                 else:
-                    table.values.index_copy_(0, index, new)
-        alm._on_commit({n: [(index, extra) for index, _, extra in chunks] for n, chunks in self._staged.items()})
+                    written.append((rows.index, new))
+            if written and sync is not None:
+                values = sync.rows(values, written, name)  # a new table: written below, once all is checked
+                stats[name] = sync.stats(*stats[name])  # dense blocks' figures are the same on every rank already
+            else:  # nothing can fail from here on without a process group: write in place
+                for index, new in written:
+                    values.index_copy_(0, index, new)
+            tables[name] = values
+        for name, values in tables.items():  # everything checked: write
+            alm._tables[name].values = values
+        alm._on_commit(extras)
         alm._i += 1
         alm._set_penalties(gammas)
-        alm._last = dict(self._stats)
-        self._open = False
+        alm._last = stats
 
     def __enter__(self) -> OuterUpdate:
         return self

@@ -129,6 +129,11 @@ class StagedALM(HierarchicalALM):
             check_schedules=False,
             **kwargs,
         )
+        if self._sync is not None:
+            raise ValueError(
+                "StagedALM does not synchronize its stages and shift tables across processes yet; "
+                "use HierarchicalALM under torch.distributed, or process_group=None for independent runs"
+            )
         levels = len(self.levels)
         if max_stage_iterations is None or isinstance(max_stage_iterations, int):
             caps = [max_stage_iterations] * levels

@@ -3,18 +3,23 @@
 Builds or loads the dataset, trains hierarchical / acceleration-only / flat
 through lexalm.HierarchicalALM, evaluates them and the expert on the same 2000
 closed-loop rollouts, prints Table I, writes results.json and the figures.
+Under ``torchrun --nproc_per_node N -m examples.toy_car`` every rank trains on
+its shard of the dataset (DDP, gloo on CPU, nccl on CUDA) and rank 0 evaluates.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 
 from . import figures
 from .config import TrainConfig, preset
@@ -71,16 +76,27 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
+    world = int(os.environ.get("WORLD_SIZE", "1"))  # set by torchrun
+    if world > 1 and not dist.is_initialized():
+        if args.device == "cuda":
+            args.device = f"cuda:{os.environ.get('LOCAL_RANK', '0')}"
+        backend = "nccl" if args.device.startswith("cuda") else "gloo"
+        dist.init_process_group(backend, timeout=datetime.timedelta(minutes=30))
+    rank = dist.get_rank() if world > 1 else 0
     cfg = preset(args.preset)
     cfg = dataclasses.replace(cfg, train=override(cfg.train, args.set))
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if rank == 0 else (lambda msg: None)
 
+    if world > 1 and rank > 0:
+        dist.barrier()  # rank 0 builds the dataset caches first
     demos = load_or_generate(cfg, out / f"dataset-{args.preset}-seed{args.seed}", cfg.demos, args.seed, log)
     held = load_or_generate(cfg, out / f"heldout-{args.preset}-seed{args.seed}", cfg.heldout_demos,
                             args.seed + 10_000, log).to(args.device)  # fmt: skip
+    if world > 1 and rank == 0:
+        dist.barrier()
     data = Data.build(demos.to(args.device))
     elapsed = time.perf_counter() - t0
     log(f"dataset: {data.n} steps, {data.ped_rows.numel()} with the pedestrian visible ({elapsed:.1f}s)")
@@ -103,10 +119,14 @@ def main(argv: list[str] | None = None) -> dict:
         "share_above_a_max": float((req > cfg.constraints.a_max).float().mean()),
         "quantiles_10_50_90": torch.quantile(req, torch.tensor([0.1, 0.5, 0.9])).tolist() if req.numel() else [],
     }
+    results["world_size"] = world
     histories = {}
     for method in args.methods:
         policy, alm, hist = train(method, data, cfg, args.seed, ckpt=out / f"ckpt-{method}-seed{args.seed}.pt",
                                   resume=args.resume, progress=not args.no_progress)  # fmt: skip
+        report = alm.report()  # the same on every rank
+        if rank > 0:
+            continue
         policy.eval()
         ro = rollout(policy.act, cfg, eval_seed, device=args.device)
         rollouts[method] = ro
@@ -114,10 +134,13 @@ def main(argv: list[str] | None = None) -> dict:
         with torch.no_grad():
             target = (held.get("action") - policy.mean) / policy.std
             m["bc_mse"] = float((policy.standardized(held.get("observation")) - target).square().mean())
-        m["report"] = alm.report().to_dict()
+        m["report"] = report.to_dict()
         results["methods"][method] = m
         histories[method] = hist
-        log(f"{method}: collision {100 * m['collision_rate']:.1f}% ({time.perf_counter() - t0:.0f}s)\n{alm.report()}")
+        log(f"{method}: collision {100 * m['collision_rate']:.1f}% ({time.perf_counter() - t0:.0f}s)\n{report}")
+    if rank > 0:
+        dist.destroy_process_group()
+        return {}
     results["history"] = histories
     results["seconds"] = time.perf_counter() - t0
 
@@ -128,6 +151,8 @@ def main(argv: list[str] | None = None) -> dict:
     figures.acceleration_histograms(rollouts, cfg, out / "fig2_total_acceleration.png")
     figures.control_histograms(rollouts, out / "fig3_controls.png")
     log(f"results and figures in {out} ({time.perf_counter() - t0:.0f}s)")
+    if world > 1:
+        dist.destroy_process_group()
     return results
 
 

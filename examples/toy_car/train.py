@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDict
 from torch import nn
 from tqdm.auto import tqdm
@@ -71,8 +72,10 @@ class Policy(nn.Module):
     def unscale(self, pred_std: torch.Tensor) -> torch.Tensor:
         return pred_std * self.std + self.mean
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.unscale(self.net(obs))
+    def forward(self, obs: torch.Tensor, standardized: bool = False) -> torch.Tensor:
+        """The action (or, with ``standardized=True``, the network's standardized output: what DDP wraps)."""
+        pred = self.net(obs)
+        return pred if standardized else self.unscale(pred)
 
     def act(self, td: TensorDict) -> TensorDict:
         with torch.no_grad():
@@ -131,20 +134,43 @@ def b_residual(pred: torch.Tensor, batch: TensorDict, cfg: Config) -> torch.Tens
     return braking_residual(pred, batch.get("state")[..., 3], batch.get("d_ped").squeeze(-1), cfg.constraints)
 
 
-def outer_update(alm: HierarchicalALM, policy: Policy, data: Data, cfg: Config, chunk: int = 65536) -> None:
-    """All multipliers at the current policy, over the whole dataset, chunk by chunk, as one outer iteration."""
+def outer_update(
+    alm: HierarchicalALM, policy: Policy, data: Data, cfg: Config, chunk: int = 65536, shard: Shard | None = None
+) -> None:
+    """All multipliers at the current policy, over the dataset (this rank's shard of it), chunk by chunk."""
     names = {b.name for b in alm.blocks}
-    dev = data.td.device
+    shard = shard or Shard.whole(data)
     with torch.no_grad(), alm.outer_update() as upd:
-        for start in range(0, data.n, chunk):
-            rows = torch.arange(start, min(start + chunk, data.n), device=dev)
+        for start in range(0, shard.rows.numel(), chunk):
+            rows = shard.rows[start : start + chunk]
             part = data.td[rows]
             upd.add({"total_acc": (a_residual(policy(part.get("observation")), part, cfg), rows)})
         if "pedestrian" in names:
-            for start in range(0, data.ped_rows.numel(), chunk):
-                idx = torch.arange(start, min(start + chunk, data.ped_rows.numel()), device=dev)
+            for start in range(0, shard.ped.numel(), chunk):
+                idx = shard.ped[start : start + chunk]
                 part = data.td[data.ped_rows[idx]]
                 upd.add({"pedestrian": (b_residual(policy(part.get("observation")), part, cfg), idx)})
+
+
+@dataclass
+class Shard:
+    """The dataset rows one rank trains on (rows ``rank::world``), and its B rows (numbers into ``ped_rows``)."""
+
+    rows: torch.Tensor
+    ped: torch.Tensor
+    rank: int = 0
+    world: int = 1
+
+    @classmethod
+    def whole(cls, data: Data) -> Shard:
+        dev = data.td.device
+        return cls(torch.arange(data.n, device=dev), torch.arange(data.ped_rows.numel(), device=dev))
+
+    @classmethod
+    def of(cls, data: Data, rank: int, world: int) -> Shard:
+        rows = torch.arange(rank, data.n, world, device=data.td.device)
+        ped = ((data.ped_rows % world) == rank).nonzero().squeeze(-1)
+        return cls(rows, ped, rank, world)
 
 
 def atomic_save(obj: object, path: Path) -> None:
@@ -164,10 +190,14 @@ def train(
 ) -> tuple[Policy, HierarchicalALM, list[dict]]:
     """Train one method; returns the policy, its HierarchicalALM and the report of every outer iteration."""
     tc = cfg.train
-    torch.manual_seed(seed)  # the same initial network for every method
+    world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+    rank = dist.get_rank() if world > 1 else 0
+    torch.manual_seed(seed)  # the same initial network for every method (and every rank)
     act = data.td.get("action")
     device = act.device
     policy = Policy(tc.hidden, act.mean(0), act.std(0)).to(device)
+    # under torchrun: DDP averages the gradients, lexalm keeps the multipliers identical (lexalm.distributed)
+    model = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
     opt = torch.optim.Adam(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     blocks = make_blocks(method, data, cfg)
     if method == "hierarchical" and tc.schedule == "staged":
@@ -175,13 +205,17 @@ def train(
     else:
         alm = HierarchicalALM(opt, blocks, check_schedules=method != "flat")
     with_b = any(b.name == "pedestrian" for b in alm.blocks)
-    # in-memory copies of what a step reads: indexing memmaps of every key costs more than the step
-    train_td = data.td.select("observation", "state", "action", "d_ped").clone()
-    uniform = replay_buffer(train_td, tc.batch, device)
     if tc.ped_sampling not in ("in_batch", "stratified"):
         raise ValueError(f"ped_sampling must be 'in_batch' or 'stratified', got {tc.ped_sampling!r}")
     stratified = with_b and tc.ped_sampling == "stratified"
-    ped = replay_buffer(train_td[data.ped_rows], tc.ped_batch, device) if stratified else None
+    if world > 1 and (stratified or tc.batch % world):
+        raise ValueError(f"under torch.distributed use ped_sampling='in_batch' and a batch divisible by {world}")
+    shard = Shard.of(data, rank, world)  # rows rank::world; each rank samples batch / world of its own
+    # in-memory copies of what a step reads: indexing memmaps of every key costs more than the step
+    train_td = data.td[shard.rows].select("observation", "state", "action", "d_ped").clone()
+    uniform = replay_buffer(train_td, tc.batch // world, device)
+    ped_td = data.td[data.ped_rows].select(*train_td.keys()).clone() if stratified else None
+    ped = replay_buffer(ped_td, tc.ped_batch, device) if ped_td is not None else None
     b_row_of = torch.full((data.n,), -1, dtype=torch.long, device=device)
     b_row_of[data.ped_rows] = torch.arange(data.ped_rows.numel(), device=device)
     history: list[dict] = []
@@ -191,8 +225,8 @@ def train(
         alm.load_state_dict(state["alm"])
         torch.set_rng_state(state["rng"].cpu())
         history = [dict(h) for h in state["history"]]
-    bar = tqdm(total=tc.outer * tc.inner, initial=alm.outer_iteration * tc.inner, desc=method, disable=not progress,
-               dynamic_ncols=True)  # fmt: skip
+    bar = tqdm(total=tc.outer * tc.inner, initial=alm.outer_iteration * tc.inner, desc=method,
+               disable=not progress or rank > 0, dynamic_ncols=True)  # fmt: skip
     while alm.outer_iteration < tc.outer:
         for k in range(tc.inner):
             # cosine from lr to lr * inner_lr_final over each inner loop: the inner solve's error shrinks
@@ -200,8 +234,8 @@ def train(
             for group in alm.param_groups:
                 group["lr"] = tc.lr * factor
             batch = uniform.sample()
-            index = batch.get("index").to(device)
-            pred_std = policy.standardized(batch.get("observation"))
+            index = shard.rows[batch.get("index").to(device)]  # dataset rows
+            pred_std = model(batch.get("observation"), standardized=True)
             pred = policy.unscale(pred_std)
             target = (batch.get("action") - policy.mean) / policy.std
             bc = (pred_std - target).square().mean()
@@ -218,13 +252,13 @@ def train(
             lagrangian.backward()
             alm.step()
             bar.update()
-        outer_update(alm, policy, data, cfg)
+        outer_update(alm, policy, data, cfg, shard=shard)
         rep = alm.report().to_dict()
         rep["bc_mse_train"] = float(bc.detach())
         history.append(rep)
         bar.set_postfix(outer=alm.outer_iteration, bc=f"{rep['bc_mse_train']:.3f}", **{
             k.split("/")[1] + "_max": f"{v:.3f}" for k, v in rep.items() if k.endswith("violation_max")})  # fmt: skip
-        if ckpt is not None:
+        if ckpt is not None and rank == 0:
             atomic_save({"policy": policy.state_dict(), "alm": alm.state_dict(), "rng": torch.get_rng_state(),
                          "history": history}, ckpt)  # fmt: skip
     bar.close()

@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import os
 
 import torch
 
@@ -117,3 +118,17 @@ def test_set_overrides_parse_as_the_field_types():
     assert (tc.inner, tc.lr, tc.hidden, tc.ped_sampling) == (7, 0.5, (8, 4), "stratified")
     with pytest.raises(SystemExit, match="FIELD=VALUE"):
         override(TINY.train, ["nope=1"])
+
+
+def test_torchrun_two_ranks_on_cpu(tmp_path):
+    """``torchrun --nproc_per_node 2 -m examples.toy_car``: both ranks train their shards, rank 0 evaluates."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "examples.toy_car",
+           "--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--methods", "hierarchical"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["world_size"] == 2 and "hierarchical" in results["methods"]
+    assert "Hierarchical IALM" in done.stdout

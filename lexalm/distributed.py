@@ -1,0 +1,124 @@
+r"""Keeping the multipliers identical on every rank under ``torch.distributed`` (DDP, ``torchrun``).
+
+:class:`~lexalm.HierarchicalALM` asks this module; the math never knows about
+processes. What is synchronized, and when:
+
+- **In** :meth:`~lexalm.HierarchicalALM.lagrangian` (every step): a dense block's
+  residual is averaged over the ranks with a differentiable all-reduce, so every rank
+  evaluates the same term and DDP's gradient average gives exactly the gradient of the
+  1-process Lagrangian over the union of the data. Indexed blocks use the local rows
+  only: with ``reduction="mean"`` and equal per-rank batches, DDP's average of the
+  per-rank means is the mean over the union (with ``"sum"``, multiply by the world
+  size, or DDP's average divides the term by it).
+- **At an outer update** (once per outer iteration): first the ranks compare what they
+  give (block names, shapes, dense or indexed): a mismatch raises the same
+  :class:`ValueError` on every rank instead of hanging. Dense residuals are averaged
+  (right for a residual of the parameters, identical everywhere, and for per-rank
+  means over equal shards; with unequal shards pass each rank's mean scaled by
+  ``world * n_rank / n_total``). Indexed rows are updated by the rank that gives them,
+  and the new values reach every rank through one all-reduce of the table's changes
+  (plus one of a row count, which finds a row given by two ranks: an error on every
+  rank, nothing written). The report's figures are reduced too, so ``report()`` is the
+  same everywhere.
+
+Every rank must call ``lagrangian`` and the outer update the same number of times.
+Give the process group a ``timeout`` (``init_process_group(..., timeout=...)``): a rank
+that raises before a collective leaves the others waiting until then.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.distributed as dist
+from torch import Tensor
+
+__all__ = ["Sync", "resolve"]
+
+
+class Sync:
+    """The collectives lexalm needs, over one process group.
+
+    Args:
+        group: A process group (``None``: the default group).
+    """
+
+    def __init__(self, group: dist.ProcessGroup | None = None) -> None:
+        self.group = group
+        self.world = dist.get_world_size(group)
+        self.rank = dist.get_rank(group)
+
+    def mean(self, t: Tensor) -> Tensor:
+        """The average over ranks, differentiable (its backward all-reduces the gradient)."""
+        return _AllReduceSum.apply(t, self.group) / self.world
+
+    def mean_(self, t: Tensor) -> Tensor:
+        """The average over ranks, in place, not differentiable."""
+        dist.all_reduce(t, op=dist.ReduceOp.SUM, group=self.group)
+        return t.div_(self.world)
+
+    def check_same(self, signature: list) -> None:
+        """Raise the same ValueError on every rank unless every rank gives the same ``signature``."""
+        everyone: list = [None] * self.world
+        dist.all_gather_object(everyone, signature, group=self.group)
+        for rank, other in enumerate(everyone):
+            if other != everyone[0]:
+                first = next((a, b) for a, b in zip([*everyone[0], None], [*other, None]) if a != b)
+                raise ValueError(
+                    f"ranks disagree on an outer update: rank 0 gives {first[0]}, rank {rank} gives {first[1]} "
+                    "(every rank must give the same blocks with the same shapes)"
+                )
+
+    def rows(self, values: Tensor, chunks: list[tuple[Tensor, Tensor]], name: str) -> Tensor:
+        """The table after every rank writes its ``(index, new)`` rows: one all-reduce of the changes.
+
+        Raises ValueError (on every rank, before anything changes) if two ranks give the same row.
+        """
+        delta = torch.zeros_like(values)
+        count = torch.zeros(values.shape[0], dtype=torch.int32, device=values.device)
+        for index, new in chunks:
+            delta.index_copy_(0, index, new - values.index_select(0, index))
+            count.index_fill_(0, index, 1)
+        dist.all_reduce(count, op=dist.ReduceOp.SUM, group=self.group)
+        twice = (count > 1).nonzero()
+        if twice.numel():
+            raise ValueError(f"block {name!r}: row {int(twice[0, 0])} was given by more than one rank")
+        dist.all_reduce(delta, op=dist.ReduceOp.SUM, group=self.group)
+        return values + delta
+
+    def stats(self, stats: Tensor, rows: int) -> tuple[Tensor, int]:
+        """Reduce :func:`lexalm.report.row_stats` figures: sums of squares add, maxima take the max."""
+        sums = torch.stack([stats[0], stats[2], torch.tensor(float(rows), dtype=stats.dtype, device=stats.device)])
+        maxima = torch.stack([stats[1], stats[3]])
+        dist.all_reduce(sums, op=dist.ReduceOp.SUM, group=self.group)
+        dist.all_reduce(maxima, op=dist.ReduceOp.MAX, group=self.group)
+        return torch.stack([sums[0], maxima[0], sums[1], maxima[1]]), round(float(sums[2]))
+
+
+class _AllReduceSum(torch.autograd.Function):
+    """``y = sum over ranks of x``; the gradient of every rank's ``x`` is the sum over ranks of ``dy``."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, group: dist.ProcessGroup | None) -> Tensor:  # type: ignore[override]
+        ctx.group = group
+        y = x.detach().clone()
+        dist.all_reduce(y, op=dist.ReduceOp.SUM, group=group)
+        return y
+
+    @staticmethod
+    def backward(ctx, dy: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+        dx = dy.clone()
+        dist.all_reduce(dx, op=dist.ReduceOp.SUM, group=ctx.group)
+        return dx, None
+
+
+def resolve(process_group: object) -> Sync | None:
+    """``"auto"``: the default group if one is initialized with more than one rank; ``None``: no sync; or a group."""
+    if process_group is None:
+        return None
+    if isinstance(process_group, str):
+        if process_group != "auto":
+            raise ValueError(f"process_group must be 'auto', None or a ProcessGroup, got {process_group!r}")
+        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+            return None
+        return Sync(None)
+    return Sync(process_group)  # type: ignore[arg-type]

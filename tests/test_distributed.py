@@ -1,0 +1,56 @@
+"""HierarchicalALM under torch.distributed: 2 gloo processes against 1 process over the union of the data."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from dist_worker import N, train, worker
+
+pytestmark = pytest.mark.skipif(not torch.distributed.is_available(), reason="no torch.distributed")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn(tmp_path, mismatch=False):
+    mp.spawn(worker, args=(2, free_port(), str(tmp_path), mismatch), nprocs=2, join=True)
+    return [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in range(2)]
+
+
+def test_two_ranks_equal_one_process_over_the_union(tmp_path):
+    ranks = spawn(tmp_path)
+    for r in ranks:
+        assert "error" not in r, r.get("trace")
+    ref = train(torch.arange(N), ddp=False)
+    for r in ranks:
+        assert torch.allclose(r["params"], ref["params"], atol=1e-10, rtol=0), (r["params"] - ref["params"]).abs().max()
+        for name, lam in ref["multipliers"].items():
+            assert torch.allclose(r["multipliers"][name], lam, atol=1e-10, rtol=0), name
+        assert r["report"] == pytest.approx(ref["report"], abs=1e-10)
+    assert ref["multipliers"]["cap"].abs().max() > 1e-3  # the indexed block is active: the test can fail
+    assert ref["multipliers"]["mean_pred"].abs().max() > 1e-3
+    # identical tables on both ranks, bit for bit; a rank-0 state dict loads in one process
+    assert torch.equal(ranks[0]["multipliers"]["cap"], ranks[1]["multipliers"]["cap"])
+    from dist_worker import D
+
+    from lexalm import ConstraintBlock, HierarchicalALM, cones
+
+    model = torch.nn.Linear(D, 1).double()  # one process, the same shapes as on the ranks
+    alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), [
+        ConstraintBlock("mean_pred", cones.Nonpositive(), priority=0, penalty=2.0, shape=(1,), dtype=torch.float64),
+        ConstraintBlock("cap", cones.Nonpositive(), priority=1, penalty=1.0, shape=(N,), dtype=torch.float64),
+    ], check_schedules=False)  # fmt: skip
+    alm.load_state_dict(ranks[0]["state"])
+    assert torch.equal(alm.multipliers("cap"), ranks[0]["multipliers"]["cap"])
+
+
+def test_mismatched_shapes_fail_on_every_rank_with_a_clear_error(tmp_path):
+    ranks = spawn(tmp_path, mismatch=True)
+    for r in ranks:
+        assert "error" in r and "ranks disagree" in r["error"] and "cap" in r["error"], r
