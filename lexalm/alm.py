@@ -15,6 +15,7 @@ from __future__ import annotations
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -488,6 +489,19 @@ class HierarchicalALM(Optimizer):
             )
 
 
+@dataclass
+class _Chunk:
+    """One staged chunk of a block: its new multipliers and figures, or (a dense residual under a process group)
+    its rows, evaluated at commit once averaged over the ranks."""
+
+    index: Tensor | None
+    new: Tensor | None = None
+    stats: Tensor | None = None
+    extra: Any = None
+    count: int = 0
+    pending: Rows | None = None
+
+
 class OuterUpdate:
     """A staged outer update, committed as one outer iteration (see :meth:`HierarchicalALM.outer_update`).
 
@@ -507,7 +521,7 @@ class OuterUpdate:
     def __init__(self, alm: HierarchicalALM) -> None:
         self._alm = alm
         self._open = True
-        self._staged: dict[str, list[Rows]] = {}
+        self._staged: dict[str, list[_Chunk]] = {}
         self._seen: dict[str, Tensor] = {}
         self._shapes: dict[str, tuple[int, ...]] = {}
 
@@ -536,15 +550,19 @@ class OuterUpdate:
                     first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
                     raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
                 masks[name] = mask
-        for name, rows in parsed.items():  # all checked: stage
-            self._staged.setdefault(name, []).append(Rows(rows.c.detach(), rows.index, rows.shape))
+        for name, rows in parsed.items():  # all checked: evaluate and stage
+            if alm._sync is not None and rows.index is None:  # averaged over the ranks first, at commit
+                chunk = _Chunk(None, pending=Rows(rows.c.detach().clone(), None, rows.shape))
+            else:
+                chunk = _Chunk(rows.index, *alm._evaluate(name, rows), count=rows.c.shape[0])
+            self._staged.setdefault(name, []).append(chunk)
             self._shapes[name] = rows.shape
             if name in masks:
                 masks[name][slice(None) if rows.index is None else rows.index] = True
                 self._seen[name] = masks[name]
 
     def commit(self) -> None:
-        """Evaluate the staged rows, write them, advance the counter, compute the next penalties.
+        """Write every staged row, advance the counter, compute the next penalties.
 
         Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
         blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
@@ -559,27 +577,26 @@ class OuterUpdate:
         gammas = alm._penalties_at(alm._i + 1)
         if sync is not None:
             sync.check_same(sorted((n, self._shapes[n], chunks[0].index is None) for n, chunks in self._staged.items()))
+            for name, chunks in self._staged.items():
+                for chunk in chunks:
+                    if chunk.pending is not None:
+                        rows = Rows(sync.mean_(chunk.pending.c), None, chunk.pending.shape)
+                        chunk.new, chunk.stats, chunk.extra = alm._evaluate(name, rows)
+                        chunk.count = rows.c.shape[0]
         tables: dict[str, Tensor] = {}
         stats: dict[str, tuple[Tensor, int]] = {}
-        extras: dict[str, list[tuple[Tensor | None, Any]]] = {}
         for name, chunks in self._staged.items():
             table = alm._tables[name]
             table.allocate(self._shapes[name])
             assert table.values is not None
-            values, written = table.values, []
-            for rows in chunks:
-                if sync is not None and rows.index is None:
-                    rows = Rows(sync.mean_(rows.c.clone()), None, rows.shape)
-                new, st, extra = alm._evaluate(name, rows)
-                extras.setdefault(name, []).append((rows.index, extra))
-                old = stats.get(name)
-                count = rows.c.shape[0]
-                stats[name] = (st, count) if old is None else (merge_stats(old[0], st), old[1] + count)
-                if rows.index is None:
-                    values = new
-                else:
-                    written.append((rows.index, new))
-            if written and sync is not None:
+            figures = chunks[0].stats
+            for chunk in chunks[1:]:
+                figures = merge_stats(figures, chunk.stats)
+            stats[name] = (figures, sum(chunk.count for chunk in chunks))
+            values, written = table.values, [(c.index, c.new) for c in chunks if c.index is not None]
+            if chunks[0].index is None:
+                values = chunks[0].new
+            elif sync is not None:
                 values = sync.rows(values, written, name)  # a new table: written below, once all is checked
                 stats[name] = sync.stats(*stats[name])  # dense blocks' figures are the same on every rank already
             else:  # nothing can fail from here on without a process group: write in place
@@ -588,7 +605,7 @@ class OuterUpdate:
             tables[name] = values
         for name, values in tables.items():  # everything checked: write
             alm._tables[name].values = values
-        alm._on_commit(extras)
+        alm._on_commit({n: [(c.index, c.extra) for c in chunks] for n, chunks in self._staged.items()})
         alm._i += 1
         alm._set_penalties(gammas)
         alm._last = stats

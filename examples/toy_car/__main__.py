@@ -78,8 +78,9 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     world = int(os.environ.get("WORLD_SIZE", "1"))  # set by torchrun
     if world > 1 and not dist.is_initialized():
-        if args.device == "cuda":
+        if args.device == "cuda":  # one GPU per rank; nccl's object collectives need the current device set
             args.device = f"cuda:{os.environ.get('LOCAL_RANK', '0')}"
+            torch.cuda.set_device(args.device)
         backend = "nccl" if args.device.startswith("cuda") else "gloo"
         dist.init_process_group(backend, timeout=datetime.timedelta(minutes=30))
     rank = dist.get_rank() if world > 1 else 0
