@@ -56,6 +56,9 @@ def main() -> None:
         for impl, median in impls.items():
             ratio = f"{median / base:.3f}" if base else "–"
             print(f"| {group} | {impl} | {median * 1e3:.3f} ms | {ratio} | {TARGETS.get(group, '')} |")
+        if group == "toy-car MLP step" and {"lexalm", "lexalm compiled"} <= impls.keys():
+            ratio = impls["lexalm compiled"] / impls["lexalm"]
+            print(f"| {group} | torch.compile / eager | {ratio:.3f} | – | reported |")
         if group == "tiny step" and {"hand", "lexalm", "cooper"} <= impls.keys():
             ours, theirs = impls["lexalm"] - impls["hand"], impls["cooper"] - impls["hand"]
             print(f"| {group} | overhead above hand | lexalm {ours * 1e6:.0f} µs, Cooper {theirs * 1e6:.0f} µs | – | |")

@@ -143,6 +143,34 @@ def mlp_lexalm():
     return step
 
 
+def mlp_lexalm_compiled():
+    """The same step with the forward pass and the Lagrangian under ``torch.compile`` (inductor); the optimizer
+    step stays eager. B's rows are taken by index, not by a boolean mask, which would make the shape
+    data-dependent (a graph break)."""
+    net, opt, obs, target, v, index, vis = mlp_setup()
+    alm = HierarchicalALM(opt, [
+        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
+        ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
+    ])  # fmt: skip
+    rows = vis.nonzero().squeeze(-1)
+
+    @torch.compile
+    def lagrangian():
+        pred = net(obs)
+        acc = pred[:, 0].square() + (v.square() / 0.3 * pred[:, 1]).square() - 6.25
+        given = {"acc": (acc, index), "ped": (pred[rows, 0] + 2, index[rows])}
+        return alm.lagrangian((pred - target).square().mean(), given)
+
+    def step():
+        lag = lagrangian()
+        alm.zero_grad()
+        lag.backward()
+        alm.step()
+
+    step()  # compiles here, outside the timing
+    return step
+
+
 def mlp_hand():
     net, opt, obs, target, v, index, vis = mlp_setup()
     lam_acc, lam_ped = torch.zeros(N), torch.zeros(N)
@@ -164,8 +192,8 @@ def mlp_hand():
     return step
 
 
-@pytest.mark.parametrize("impl", ["hand", "lexalm"])
+@pytest.mark.parametrize("impl", ["hand", "lexalm", "lexalm compiled"])
 def test_mlp_step(benchmark, impl):
-    step = {"hand": mlp_hand, "lexalm": mlp_lexalm}[impl]()
+    step = {"hand": mlp_hand, "lexalm": mlp_lexalm, "lexalm compiled": mlp_lexalm_compiled}[impl]()
     benchmark.group = "toy-car MLP step"
     benchmark.pedantic(step, rounds=15, warmup_rounds=2)

@@ -171,7 +171,7 @@ class Report:
         return [lv.level for lv in self.levels if lv.status == "infeasible"]
 
     def to_dict(self) -> dict[str, float]:
-        """A flat dict of scalars (``"level0/pedestrian/violation_max"``, ``"level0/status_infeasible"``, ...)."""
+        """A flat dict of scalars (``"level0/pedestrian/violation_max"``, ``"level0/infeasible"``, ...)."""
         out: dict[str, float] = {"outer_iteration": float(self.outer_iteration)}
         fields = ("penalty", "violation_norm", "violation_max", "shift_norm", "shift_max", "multiplier_norm")
         for lv in self.levels:

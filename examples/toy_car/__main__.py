@@ -10,6 +10,7 @@ its shard of the dataset (DDP, gloo on CPU, nccl on CUDA) and rank 0 evaluates.
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import datetime
 import json
@@ -43,6 +44,16 @@ def table(results: dict) -> str:
         "{:.1f}–{:.1f}".format(*(100 * x for x in results["methods"][m]["collision_ci95"])) for m in names
     )
     return "\n".join([head, rule, rate + " |", ci + " |"])
+
+
+def write_history(histories: dict[str, list[dict]], path: Path) -> None:
+    """One CSV row per method and outer iteration: the report's flat scalars (``level0/pedestrian/penalty``, ...)."""
+    keys = sorted({k for rows in histories.values() for r in rows for k in r})
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, ["method", *keys])
+        writer.writeheader()
+        for method, rows in histories.items():
+            writer.writerows({"method": method, **r} for r in rows)
 
 
 def override(train_cfg: TrainConfig, items: list[str]) -> TrainConfig:
@@ -151,6 +162,8 @@ def main(argv: list[str] | None = None) -> dict:
         figures.environment(rollouts["expert"], rollouts["hierarchical"], demos, cfg, out / "fig1_environment.png")
     figures.acceleration_histograms(rollouts, cfg, out / "fig2_total_acceleration.png")
     figures.control_histograms(rollouts, out / "fig3_controls.png")
+    write_history(histories, out / "training_history.csv")
+    figures.training_curves(histories, out / "fig4_training_curves.png")
     log(f"results and figures in {out} ({time.perf_counter() - t0:.0f}s)")
     if world > 1:
         dist.destroy_process_group()

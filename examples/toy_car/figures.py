@@ -108,3 +108,31 @@ def control_histograms(rollouts: dict[str, TensorDict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+CURVES = (("penalty", "penalty γ"), ("violation_max", "largest row violation"), ("multiplier_norm", "‖λ‖"))
+
+
+def training_curves(histories: dict[str, list[dict]], path: Path) -> None:
+    """Penalty, largest violation and multiplier norm of every block against outer iterations, per method.
+
+    ``histories`` are the per-outer-iteration ``Report.to_dict()`` rows that ``train`` returns.
+    """
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(4.2 * len(CURVES), 3.4))
+    styles = {"pedestrian": "-", "total_acc": "--"}
+    colors = dict(zip(LABELS, ("C0", "C1", "C2")))
+    for ax, (field, title) in zip(axes, CURVES):
+        for method, rows in histories.items():
+            outer = [r["outer_iteration"] for r in rows]
+            for key in sorted({k for r in rows for k in r if k.endswith(f"/{field}") and k.count("/") == 2}):
+                block = key.split("/")[1]
+                values = [max(r[key], 1e-12) for r in rows]
+                ax.plot(outer, values, styles.get(block, ":"), color=colors.get(method, "k"),
+                        label=f"{LABELS.get(method, method)}: {block}")  # fmt: skip
+        ax.set_yscale("log")
+        ax.set_xlabel("outer iteration")
+        ax.set_title(title)
+    axes[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

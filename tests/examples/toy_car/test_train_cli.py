@@ -54,9 +54,19 @@ def test_cli_end_to_end_tiny(tmp_path, capsys):
                     "acc_excess_max", "offroad_rate"):  # fmt: skip
             assert key in r
     assert "bc_mse" in saved["methods"]["hierarchical"] and "report" in saved["methods"]["flat"]
-    for fig in ("fig1_environment.png", "fig2_total_acceleration.png", "fig3_controls.png"):
+    for fig in ("fig1_environment.png", "fig2_total_acceleration.png", "fig3_controls.png",
+                "fig4_training_curves.png"):  # fmt: skip
         assert (tmp_path / fig).stat().st_size > 10_000
     assert results["methods"].keys() == saved["methods"].keys()
+    # the loggers' view: one CSV row per method and outer iteration, the report's flat scalars
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "training_history.csv").open()))
+    assert len(rows) == 3 * TINY.train.outer and {r["method"] for r in rows} == {"hierarchical", "acc_only", "flat"}
+    hier = [r for r in rows if r["method"] == "hierarchical"]
+    assert [float(r["outer_iteration"]) for r in hier] == [float(i) for i in range(1, TINY.train.outer + 1)]
+    assert float(hier[-1]["level1/total_acc/penalty"]) == saved["methods"]["hierarchical"]["report"][
+        "level1/total_acc/penalty"]  # fmt: skip
     # a second run with --resume reuses the dataset cache and the finished checkpoints
     again = main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--resume"])
     assert again["methods"]["hierarchical"]["collision_rate"] == saved["methods"]["hierarchical"]["collision_rate"]

@@ -1,0 +1,1 @@
+"""HierarchicalALM in a PyTorch Lightning module: ``python -m examples.lightning``."""
