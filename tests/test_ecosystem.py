@@ -130,3 +130,29 @@ def test_autocast_bf16_keeps_multipliers_in_float32_and_matches_float32_training
     # bf16 has 8 bits of mantissa: predictions differ by ~1e-2 relative; the multipliers follow
     assert torch.allclose(lam16, lam32, atol=0.05 * float(lam32.abs().max()) + 1e-3)
     assert abs(viol16 - viol32) < 0.05
+
+
+def test_grad_scaler_steps_the_alm_like_an_unscaled_step():
+    """torch.amp.GradScaler(...).step(alm): the ALM is an Optimizer; a power-of-2 scale cancels exactly."""
+
+    def run(scaled: bool):
+        torch.manual_seed(0)
+        net, x = torch.nn.Linear(3, 1), torch.randn(32, 3)
+        alm = HierarchicalALM(torch.optim.SGD(net.parameters(), lr=0.1),
+                              [ConstraintBlock("cap", cones.Nonpositive(), shape=(32,), penalty=10.0)])  # fmt: skip
+        scaler = torch.amp.GradScaler("cpu", init_scale=2.0**10)
+        for _ in range(5):
+            pred = net(x).squeeze(-1)
+            loss = alm.lagrangian(pred.square().mean(), {"cap": pred - 0.1})
+            alm.zero_grad()
+            if scaled:
+                scaler.scale(loss).backward()
+                scaler.step(alm)
+                scaler.update()
+            else:
+                loss.backward()
+                alm.step()
+        return [p.detach() for p in net.parameters()]
+
+    for a, b in zip(run(False), run(True)):
+        assert torch.equal(a, b)
