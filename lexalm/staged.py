@@ -149,7 +149,6 @@ class StagedALM(HierarchicalALM):
         self._caps: list[int | None] = caps
         self._stage = 0
         self._stage_ends: list[int] = []
-        self._change = math.inf
         self._shifts = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # frozen shifts ŝ
         self._estimates = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # the stage's latest
         self._estimated = False  # whether the current stage has an estimate yet
@@ -234,7 +233,6 @@ class StagedALM(HierarchicalALM):
         if self._stage == len(self.levels):
             return
         self._estimated = True
-        self._change = worst
         cap = self._caps[self._stage]
         ran = self._i + 1 - (self._stage_ends[-1] if self._stage_ends else 0)
         if worst <= self.tol or (cap is not None and ran >= cap):
@@ -289,7 +287,7 @@ class StagedALM(HierarchicalALM):
                 if values is not None:
                     tables[n].shape = self._tables[n].shape
         self._stage, self._stage_ends = stage, [int(e) for e in stages["stage_ends"]]
-        self._estimated, self._change = bool(stages["estimated"]), math.inf
+        self._estimated = bool(stages["estimated"])
 
 
 def _checked(table: MultiplierTable, value: Tensor | None, key: str) -> Tensor | None:
