@@ -200,12 +200,17 @@ def run_alm(
     """Algorithm 1 with (near) exact inner solves by LBFGS; returns the ALM and x after each outer iteration."""
     x = torch.tensor(case.c, dtype=dtype).requires_grad_(True)
     alm = make_alm(case, x, schedules, flat=flat, reduction=reduction)
+    return alm, iterate(alm, case, x, outer, inner_solve)
+
+
+def iterate(alm: HierarchicalALM, case: Case, x: Tensor, outer: int, solve: Callable) -> list[Tensor]:
+    """``outer`` outer iterations: ``solve(alm, case, x)`` in place, then the multiplier update; x after each."""
     xs = []
     for _ in range(outer):
-        inner_solve(alm, case, x)
+        solve(alm, case, x)
         alm.update_multipliers(residuals(case, x.detach()))
         xs.append(x.detach().clone())
-    return alm, xs
+    return xs
 
 
 def inner_solve(alm: HierarchicalALM, case: Case, x: Tensor, rounds: int = 3) -> None:
@@ -307,12 +312,7 @@ def run_staged(case: Case, outer: int, **kwargs) -> tuple[HierarchicalALM, list[
         for k, b in enumerate(case.blocks)
     ]
     alm = StagedALM(torch.optim.SGD([x], lr=0.0), blocks, **kwargs)
-    xs = []
-    for _ in range(outer):
-        newton_solve(alm, case, x)
-        alm.update_multipliers(residuals(case, x.detach()))
-        xs.append(x.detach().clone())
-    return alm, xs
+    return alm, iterate(alm, case, x, outer, newton_solve)
 
 
 def reached(errors: Sequence[float], tol: float) -> int | None:

@@ -11,7 +11,7 @@ import math
 
 import pytest
 import torch
-from problems import CASE, CASES, Block, Case, objective, reached, residuals, run_staged, soc_ball_case
+from problems import CASE, CASES, Block, Case, objective, reached, run_staged, soc_ball_case
 
 from lexalm import ConstraintBlock, StagedALM, cones
 
@@ -158,17 +158,15 @@ def test_checkpoint_mid_stage_resumes_exactly():
     case = CASE["7"]
     full, xs_full = run_staged(case, 12)
     alm, xs = run_staged(case, 4)
-    assert alm.stage == 0 or alm.stage < 2  # mid-run
+    assert alm.stage == 1  # mid-run: the low level's stage (case 7's stages end at 2 and 7)
     state = alm.state_dict()
     x = xs[-1].clone().requires_grad_(True)
     resumed = StagedALM(torch.optim.SGD([x], lr=0.0), [ConstraintBlock(b.name, b.cone, priority=b.priority,
                         shape=b.shape, reduction="sum", dtype=F64) for b in alm.blocks])  # fmt: skip
     resumed.load_state_dict(state)
-    from problems import newton_solve
+    from problems import iterate, newton_solve
 
-    for _ in range(8):
-        newton_solve(resumed, case, x)
-        resumed.update_multipliers(residuals(case, x.detach()))
+    iterate(resumed, case, x, 8, newton_solve)
     assert resumed.stage_ends == full.stage_ends
     assert torch.allclose(x.detach(), xs_full[-1], atol=1e-12, rtol=0)
     assert torch.allclose(resumed.shift("b1"), full.shift("b1"), atol=1e-12, rtol=0)
