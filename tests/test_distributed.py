@@ -54,3 +54,32 @@ def test_mismatched_shapes_fail_on_every_rank_with_a_clear_error(tmp_path):
     ranks = spawn(tmp_path, mismatch=True)
     for r in ranks:
         assert "error" in r and "ranks disagree" in r["error"] and "cap" in r["error"], r
+
+
+def test_process_group_choice_and_stagedalm_refusal():
+    """ "auto" without a group (or with one rank) syncs nothing; a bad value is an error; StagedALM refuses a group."""
+    import datetime
+
+    import torch.distributed as dist
+
+    from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones
+    from lexalm.distributed import resolve
+
+    assert resolve(None) is None and resolve("auto") is None  # no group initialized in this process
+    with pytest.raises(ValueError, match="process_group must be"):
+        resolve("everyone")
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{free_port()}", rank=0, world_size=1,
+                            timeout=datetime.timedelta(seconds=30))  # fmt: skip
+    try:
+        x = torch.zeros(1, requires_grad=True)
+        blocks = [ConstraintBlock("a", cones.Zero(), shape=(1,))]
+        assert HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks)._sync is None  # "auto", one rank
+        group = dist.new_group([0])
+        synced = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, process_group=group)
+        synced.update_multipliers({"a": torch.tensor([2.0])})  # one rank: the same update as without a group
+        assert synced.multipliers("a").tolist() == [-30.0]
+        with pytest.raises(ValueError, match="StagedALM does not synchronize"):
+            StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,))],
+                      process_group=group)  # fmt: skip
+    finally:
+        dist.destroy_process_group()
