@@ -272,8 +272,10 @@ def random_case(seed: int, num_levels: int, n: int = 6) -> Case:
 def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -> None:
     """An exact inner solve for small problems: damped (semismooth) Newton on the Lagrangian as a function of x.
 
-    Minimum-norm steps (least squares) where the Hessian is singular, as on an objective-free stage of
-    :class:`lexalm.StagedALM`; Armijo backtracking. Stops when the gradient's largest entry is below 1e-12 (round-off
+    Minimum-norm steps (the pseudo-inverse, from an eigendecomposition) where the Hessian is singular, as on an
+    objective-free stage of :class:`lexalm.StagedALM`; Armijo backtracking. Not ``torch.linalg.lstsq``: its default
+    CPU driver (MKL's gelsy) gives [[1, 1, 0], [1, 1, 0], [0, 0, 1]] rank 1 and drops its third direction, which
+    stalled case 7's first stage on one CI machine. Stops when the gradient's largest entry is below 1e-12 (round-off
     of float64 at penalties of 1e3), the Newton decrement is below 1e-24, or the line search finds no decrease.
     """
     from torch.func import grad, hessian
@@ -286,7 +288,7 @@ def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -
         g = grad(f)(v)
         if float(g.abs().max()) < 1e-12:
             break
-        step = -torch.linalg.lstsq(hessian(f)(v), g.unsqueeze(-1), rcond=None).solution.squeeze(-1)
+        step = -torch.linalg.pinv(hessian(f)(v), hermitian=True) @ g  # eigh-based: see the docstring
         slope = float(g @ step)
         if not slope < 0:
             step, slope = -g, -float(g @ g)

@@ -33,7 +33,7 @@ def residuals(x):
 
 
 def newton(alm, x):
-    """Exact inner solve: Newton steps (least squares where the Hessian is singular) with backtracking."""
+    """Exact inner solve: Newton steps (the pseudo-inverse where the Hessian is singular) with backtracking."""
 
     def lagrangian(v):
         return alm.lagrangian(0.5 * (v - c).square().sum(), residuals(v))
@@ -41,7 +41,7 @@ def newton(alm, x):
     v = x.detach().clone()
     for _ in range(50):
         g = grad(lagrangian)(v)
-        step = -torch.linalg.lstsq(hessian(lagrangian)(v), g.unsqueeze(-1)).solution.squeeze(-1)
+        step = -torch.linalg.pinv(hessian(lagrangian)(v), hermitian=True) @ g
         if float(g.abs().max()) < 1e-12 or -float(g @ step) < 1e-24:
             break
         t = 1.0
