@@ -151,7 +151,6 @@ class StagedALM(HierarchicalALM):
         self._stage_ends: list[int] = []
         self._shifts = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # frozen shifts ŝ
         self._estimates = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # the stage's latest
-        self._estimated = False  # whether the current stage has an estimate yet
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -170,6 +169,10 @@ class StagedALM(HierarchicalALM):
         if table.values is None:
             raise RuntimeError(f"block {name!r}: its shape is not known yet (no residual given, no shape=)")
         return table.external().clone()
+
+    def _stage_start(self) -> int:
+        """The outer iteration at which the current stage began."""
+        return self._stage_ends[-1] if self._stage_ends else 0
 
     def to(self, device: torch.device | str) -> StagedALM:
         super().to(device)
@@ -210,7 +213,8 @@ class StagedALM(HierarchicalALM):
             if level == self._stage:
                 table = self._estimates[name]
                 table.allocate(rows.shape)
-                change = _max_abs(violation - table.gather(rows)) if self._estimated else math.inf
+                estimated = self._i > self._stage_start()  # an earlier outer update of this stage left one
+                change = _max_abs(violation - table.gather(rows)) if estimated else math.inf
                 return lam, row_stats(violation, violation), ("estimate", violation, change)
             return lam, row_stats(violation, violation), None
 
@@ -232,9 +236,8 @@ class StagedALM(HierarchicalALM):
                     worst = max(worst, change)
         if self._stage == len(self.levels):
             return
-        self._estimated = True
         cap = self._caps[self._stage]
-        ran = self._i + 1 - (self._stage_ends[-1] if self._stage_ends else 0)
+        ran = self._i + 1 - self._stage_start()
         if worst <= self.tol or (cap is not None and ran >= cap):
             for name in self.levels[self._stage]:
                 estimate = self._estimates[name].values
@@ -244,7 +247,6 @@ class StagedALM(HierarchicalALM):
                 self._estimates[name].values = None
             self._stage += 1
             self._stage_ends.append(self._i + 1)
-            self._estimated = False
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -257,7 +259,6 @@ class StagedALM(HierarchicalALM):
         state["stages"] = {
             "stage": self._stage,
             "stage_ends": list(self._stage_ends),
-            "estimated": self._estimated,
             "shifts": dump(self._shifts),
             "estimates": dump(self._estimates),
         }
@@ -266,7 +267,7 @@ class StagedALM(HierarchicalALM):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`; the stage part is checked before anything is written."""
         stages = state_dict.get("stages") if isinstance(state_dict, dict) else None
-        keys = {"stage", "stage_ends", "estimated", "shifts", "estimates"}
+        keys = {"stage", "stage_ends", "shifts", "estimates"}
         if not isinstance(stages, dict) or not keys <= set(stages):
             raise ValueError("not a StagedALM state dict (no complete 'stages' entry)")
         stage = stages["stage"]
@@ -287,7 +288,6 @@ class StagedALM(HierarchicalALM):
                 if values is not None:
                     tables[n].shape = self._tables[n].shape
         self._stage, self._stage_ends = stage, [int(e) for e in stages["stage_ends"]]
-        self._estimated = bool(stages["estimated"])
 
 
 def _checked(table: MultiplierTable, value: Tensor | None, key: str) -> Tensor | None:
