@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -209,31 +209,28 @@ class StagedALM(HierarchicalALM):
                 s = self._shifts[name].gather(rows)
                 new = F.multiplier_update(c - s, lam, gamma, block.cone)
                 left = F.shift_estimate(c - s, lam, gamma, block.cone)  # what the shifted constraint still misses
-                return new, row_stats(violation, s + left), ("residual", _max_abs(left))
+                return new, row_stats(violation, s + left), _max_abs(left)
             if level == self._stage:
                 table = self._estimates[name]
                 table.allocate(rows.shape)
                 estimated = self._i > self._stage_start()  # an earlier outer update of this stage left one
                 change = _max_abs(violation - table.gather(rows)) if estimated else math.inf
-                return lam, row_stats(violation, violation), ("estimate", violation, change)
+                return lam, row_stats(violation, violation), _Estimate(violation, change)
             return lam, row_stats(violation, violation), None
 
     def _on_commit(self, extras: dict[str, list[tuple[Tensor | None, Any]]]) -> None:
         worst = 0.0
         for name, chunks in extras.items():
             for index, extra in chunks:
-                if extra is None:
-                    continue
-                if extra[0] == "residual":
-                    worst = max(worst, extra[1])
-                else:
-                    _, estimate, change = extra
+                if isinstance(extra, _Estimate):
                     table = self._estimates[name]
                     if index is None:
-                        table.values = estimate.clone()
+                        table.values = extra.values.clone()
                     else:
-                        table.values.index_copy_(0, index, estimate)  # type: ignore[union-attr]
-                    worst = max(worst, change)
+                        table.values.index_copy_(0, index, extra.values)  # type: ignore[union-attr]
+                    worst = max(worst, extra.change)
+                elif extra is not None:  # what a shifted constraint above the stage still misses
+                    worst = max(worst, extra)
         if self._stage == len(self.levels):
             return
         cap = self._caps[self._stage]
@@ -288,6 +285,14 @@ class StagedALM(HierarchicalALM):
                 if values is not None:
                     tables[n].shape = self._tables[n].shape
         self._stage, self._stage_ends = stage, [int(e) for e in stages["stage_ends"]]
+
+
+@dataclass
+class _Estimate:
+    """The stage's shift estimate on some rows, and how far it moved since the last outer update (max abs)."""
+
+    values: Tensor
+    change: float
 
 
 def _checked(table: MultiplierTable, value: Tensor | None, key: str) -> Tensor | None:
