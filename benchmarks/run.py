@@ -36,6 +36,11 @@ def main() -> None:
         if done.returncode != 0:
             sys.exit(done.stdout + done.stderr)
         data = json.loads(out.read_text())
+    print_tables(data)
+
+
+def print_tables(data: dict) -> None:
+    """The tables of benchmarks/README.md from a pytest-benchmark JSON report."""
     groups: dict[str, dict[str, float]] = {}
     convergence = [b["extra_info"] for b in data["benchmarks"] if b["group"] == "convergence"]
     toy = [b["extra_info"] for b in data["benchmarks"] if b["group"] == "toy car per schedule"]
@@ -48,38 +53,61 @@ def main() -> None:
     threads = os.environ.get("LEXALM_BENCH_THREADS", "1")
     print(f"machine: {platform.machine()}, {cores} cores; torch {torch.__version__}, {threads} torch thread(s) "
           f"in the benchmarks; python {platform.python_version()}")  # fmt: skip
-    print()
-    print("| group | implementation | median | ratio to baseline | target |")
-    print("|---|---|---|---|---|")
+    rows = []
     for group, impls in groups.items():
         base = next((impls[k] for k in impls if k in BASELINES), None)
         for impl, median in impls.items():
             ratio = f"{median / base:.3f}" if base else "–"
-            print(f"| {group} | {impl} | {median * 1e3:.3f} ms | {ratio} | {TARGETS.get(group, '')} |")
+            rows.append([group, impl, f"{median * 1e3:.3f} ms", ratio, TARGETS.get(group, "")])
         if group == "toy-car MLP step" and {"lexalm", "lexalm compiled"} <= impls.keys():
             ratio = impls["lexalm compiled"] / impls["lexalm"]
-            print(f"| {group} | torch.compile / eager | {ratio:.3f} | – | reported |")
+            rows.append([group, "torch.compile / eager", f"{ratio:.3f}", "–", "reported"])
         if group == "tiny step" and {"hand", "lexalm", "cooper"} <= impls.keys():
             ours, theirs = impls["lexalm"] - impls["hand"], impls["cooper"] - impls["hand"]
-            print(f"| {group} | overhead above hand | lexalm {ours * 1e6:.0f} µs, Cooper {theirs * 1e6:.0f} µs | – | |")
+            rows.append(
+                [group, "overhead above hand", f"lexalm {ours * 1e6:.0f} µs, Cooper {theirs * 1e6:.0f} µs", "–", ""]
+            )
+    _table(["group", "implementation", "median", "ratio to baseline", "target"], rows)
     if convergence:
-        print()
-        print("| problem | schedule (high → low) | outer iterations from which the error stays within 1e-2 | 1e-4 | "
-              "1e-6 | error at the budget |")  # fmt: skip
-        print("|---|---|---|---|---|---|")
-        for c in convergence:
-            label = c["schedule"].replace(" | ", ", ")
-            print(f"| {c['problem']} | {label} | {c['0.01']} | {c['0.0001']} | {c['1e-06']} | "
-                  f"{c['final_error']:.2e} |")  # fmt: skip
+        header = ["problem", "schedule (high → low)", "outer iterations from which the error stays within 1e-2",
+                  "1e-4", "1e-6", "error at the budget"]  # fmt: skip
+        rows = [
+            [
+                c["problem"],
+                c["schedule"].replace(" | ", ", "),
+                c["0.01"],
+                c["0.0001"],
+                c["1e-06"],
+                f"{c['final_error']:.2e}",
+            ]
+            for c in convergence
+        ]
+        _table(header, rows)
     if toy:
-        print()
-        print("| toy car, hierarchical, schedule | collisions | steps above 2.5 | mean excess | off road | "
-              "B max violation (train) | A violation norm (train) |")  # fmt: skip
-        print("|---|---|---|---|---|---|---|")
-        for t in toy:
-            rates = f"{100 * t['collision_rate']:.1f}% | {100 * t['acc_violation_step_share']:.2f}%"
-            rest = f"{t['acc_excess_mean']:.2f} | {100 * t['offroad_rate']:.1f}% | {t['pedestrian_violation_max']:.3f}"
-            print(f"| {t['schedule']} | {rates} | {rest} | {t['total_acc_violation_norm']:.1f} |")
+        header = ["toy car, hierarchical, schedule", "collisions", "steps above 2.5", "mean excess", "off road",
+                  "B max violation (train)", "A violation norm (train)"]  # fmt: skip
+        rows = [
+            [
+                t["schedule"],
+                f"{100 * t['collision_rate']:.1f}%",
+                f"{100 * t['acc_violation_step_share']:.2f}%",
+                f"{t['acc_excess_mean']:.2f}",
+                f"{100 * t['offroad_rate']:.1f}%",
+                f"{t['pedestrian_violation_max']:.3f}",
+                f"{t['total_acc_violation_norm']:.1f}",
+            ]
+            for t in toy
+        ]
+        _table(header, rows)
+
+
+def _table(header: list[str], rows: list[list]) -> None:
+    """A markdown table, after a blank line."""
+    print()
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for row in rows:
+        print("| " + " | ".join(str(v) for v in row) + " |")
 
 
 if __name__ == "__main__":
