@@ -144,8 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
         rollouts[method] = ro
         m = metrics(ro, cfg)
         with torch.no_grad():
-            target = (held.get("action") - policy.mean) / policy.std
-            m["bc_mse"] = float((policy.standardized(held.get("observation")) - target).square().mean())
+            m["bc_mse"] = float(policy.bc_loss(policy(held.get("observation"), standardized=True), held.get("action")))
         m["report"] = report.to_dict()
         results["methods"][method] = m
         histories[method] = hist

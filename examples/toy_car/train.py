@@ -66,11 +66,12 @@ class Policy(nn.Module):
         self.register_buffer("mean", mean.clone())
         self.register_buffer("std", std.clone())
 
-    def standardized(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
-
     def unscale(self, pred_std: torch.Tensor) -> torch.Tensor:
         return pred_std * self.std + self.mean
+
+    def bc_loss(self, pred_std: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The behaviour-cloning loss: mean squared error in standardized action units."""
+        return (pred_std - (action - self.mean) / self.std).square().mean()
 
     def forward(self, obs: torch.Tensor, standardized: bool = False) -> torch.Tensor:
         """The action (or, with ``standardized=True``, the network's standardized output: what DDP wraps)."""
@@ -237,8 +238,7 @@ def train(
             index = shard.rows[batch.get("index").to(device)]  # dataset rows
             pred_std = model(batch.get("observation"), standardized=True)
             pred = policy.unscale(pred_std)
-            target = (batch.get("action") - policy.mean) / policy.std
-            bc = (pred_std - target).square().mean()
+            bc = policy.bc_loss(pred_std, batch.get("action"))
             given = {"total_acc": (a_residual(pred, batch, cfg), index)}
             if with_b and tc.ped_sampling == "in_batch":
                 b_index = b_row_of[index]
