@@ -274,8 +274,9 @@ def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -
 
     Minimum-norm steps (the pseudo-inverse, from an eigendecomposition) where the Hessian is singular, as on an
     objective-free stage of :class:`lexalm.StagedALM`; Armijo backtracking. Not ``torch.linalg.lstsq``: its default
-    CPU driver (MKL's gelsy) gives [[1, 1, 0], [1, 1, 0], [0, 0, 1]] rank 1 and drops its third direction, which
-    stalled case 7's first stage on one CI machine. Stops when the gradient's largest entry is below 1e-12 (round-off
+    CPU driver (MKL's gelsy) gives [[1, 1, 0], [1, 1, 0], [0, 0, 1]] rank 1 on some calls and rank 2 on others
+    (measured: both within 200 identical calls), and rank 1 drops its third direction: that stalled case 7's
+    level-1 stage on CI. Stops when the gradient's largest entry is below 1e-12 (round-off
     of float64 at penalties of 1e3), the Newton decrement is below 1e-24, or the line search finds no decrease.
     """
     from torch.func import grad, hessian

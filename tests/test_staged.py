@@ -75,6 +75,18 @@ def test_reference_cases_reach_1e_6_within_30_outer_iterations(case):
     assert all(alm.penalty(f"b{k}") <= 1e4 for k in range(len(case.blocks)))
 
 
+def test_the_newton_inner_solve_is_exact_on_a_singular_stage():
+    """Case 7, level 1's stage (outer iteration 3): the objective is off, so the Hessian in x is singular
+    (x0 - x1 is free); one exact solve must still put x2 at its closest-feasible value -1 (hand-derived: the
+    stage's distance term is (x2 + 1)_+^2 / 2, nothing else involves x2). A least-squares step that misjudges
+    the Hessian's rank and drops x2's direction (``torch.linalg.lstsq`` did, on some calls) leaves it at 2.5."""
+    case = CASE["7"]
+    alm, xs = run_staged(case, 3)
+    assert alm.stage_ends == [2]
+    assert float(xs[2][2]) == pytest.approx(-1.0, abs=1e-12)
+    assert float(xs[2][0] + xs[2][1]) == pytest.approx(2.0, abs=1e-2)  # the shifted x0 + x1 >= 2, to O(1/penalty)
+
+
 def test_case_7_does_not_land_on_the_flat_compromise():
     case = CASE["7"]
     _, xs = run_staged(case, 20)
