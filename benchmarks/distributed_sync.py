@@ -3,7 +3,7 @@
 ``torchrun --nproc_per_node 2 benchmarks/distributed_sync.py`` (CPU, gloo; ``make bench-dist``). Compares, side
 by side in one run, the two ways to give every rank the full updated table:
 
-- ``all_reduce`` (what lexalm does, :meth:`lexalm.distributed.Sync.rows`): every rank writes its rows' changes into
+- ``all_reduce`` (what lexalm does, :meth:`lexalm.distributed.Sync.share_rows`): every rank writes its rows' changes into
   a zero table and one all-reduce sums them, plus an all-reduce of an int32 row count (duplicates across ranks);
 - ``all_gather``: every rank gathers the others' (index, value) pairs (padded to the largest shard) and writes them.
 
@@ -61,8 +61,8 @@ def main() -> None:
             out.index_copy_(0, i[keep], v[keep])
         return out
 
-    assert torch.equal(gather(), sync.rows(table, [(index, new)], "x"))  # the same table either way
-    t_reduce = timed(lambda: sync.rows(table, [(index, new)], "x"))
+    assert torch.equal(gather(), sync.share_rows(table, [(index, new)], "x"))  # the same table either way
+    t_reduce = timed(lambda: sync.share_rows(table, [(index, new)], "x"))
     t_gather = timed(gather)
 
     def alm(group):

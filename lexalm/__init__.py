@@ -6,10 +6,12 @@ lexicographic closest-feasible problem.
 """
 
 from . import cones, functional, schedules
-from .alm import HierarchicalALM, OuterUpdate, ScheduleWarning
+from .alm import HierarchicalALM
 from .block import ConstraintBlock
 from .report import BlockReport, LevelReport, Report
+from .schedules import ScheduleWarning
 from .staged import StagedALM
+from .update import OuterUpdate
 
 __version__ = "0.1.0"
 

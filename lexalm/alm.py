@@ -8,6 +8,19 @@ applies, block by block,
 .. math:: \lambda^{i+1} = -\gamma_i\,\bigl(z - P_{\mathcal K}(z)\bigr), \qquad z = C(u^{i+1}) - \lambda^i/\gamma_i,
 
 and advances the outer counter ``i``. All the math is in :mod:`lexalm.functional`.
+
+Who writes what: the multiplier tables (:class:`~lexalm.multipliers.MultiplierTable`)
+are written only by :meth:`HierarchicalALM._commit` (an outer update) and
+:meth:`~HierarchicalALM.load_state_dict`; the outer state
+(:class:`~lexalm.state.OuterState`) is replaced whole by the same two.
+:class:`~lexalm.update.OuterUpdate` only stages chunks.
+
+A variant (:class:`~lexalm.StagedALM`) changes the algorithm through three hooks,
+in this order of events: :meth:`~HierarchicalALM._term` (a block's part of the
+Lagrangian), :meth:`~HierarchicalALM._evaluate` (a chunk's new multipliers and
+figures, as a :class:`~lexalm.update.ChunkResult`; pure), and
+:meth:`~HierarchicalALM._advance` (called once an outer update is committed and
+``i`` has advanced, with what was committed; it writes the variant's own state).
 """
 
 from __future__ import annotations
@@ -15,7 +28,7 @@ from __future__ import annotations
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from functools import partial, reduce
 from typing import Any
 
 import torch
@@ -23,36 +36,28 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
+from ._checks import positive_finite
 from .block import ConstraintBlock
-from .cones import Cone
-from .distributed import resolve
-from .multipliers import MultiplierTable, Residual, Rows
-from .report import BlockReport, LevelReport, Report, merge_stats, row_stats
-from .schedules import Schedule, check_hierarchy, default_schedules, evaluate
+from .distributed import sync_for
+from .multipliers import MultiplierTable
+from .report import BlockReport, Report, RowStats, assemble
+from .residuals import Residual, Rows, check_values, parse, table_shape
+from .schedules import Schedule, ScheduleWarning, check_hierarchy, default_schedules, penalty_at
+from .state import OuterState, Penalties
+from .update import ChunkResult, OuterUpdate, Staged
 
-__all__ = ["HierarchicalALM", "OuterUpdate", "ScheduleWarning"]
+__all__ = ["HierarchicalALM"]
 
 FORMAT_VERSION = 1
 
-
-class ScheduleWarning(UserWarning):
-    r"""The penalty schedules contradict the conditions of the theory.
-
-    Raised as a warning (once per construction) by :class:`HierarchicalALM` when
-    :func:`lexalm.schedules.check_hierarchy` finds that :math:`\sum_i\gamma_i` looks
-    bounded on a block or that a ratio between successive levels is not falling.
-
-    Example:
-        >>> import warnings, torch
-        >>> from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
-        >>> x = torch.zeros(1, requires_grad=True)
-        >>> with warnings.catch_warnings(record=True) as caught:
-        ...     warnings.simplefilter("always")
-        ...     _ = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
-        ...         ConstraintBlock("a", cones.Zero(), priority=0, penalty=15.0),
-        ...         ConstraintBlock("b", cones.Zero(), priority=1, penalty=15.0)])
-        >>> [w.category is ScheduleWarning for w in caught]
-        [True]"""
+_HOOKS = (
+    "_optimizer_step_pre_hooks",
+    "_optimizer_step_post_hooks",
+    "_optimizer_state_dict_pre_hooks",
+    "_optimizer_state_dict_post_hooks",
+    "_optimizer_load_state_dict_pre_hooks",
+    "_optimizer_load_state_dict_post_hooks",
+)
 
 
 class HierarchicalALM(Optimizer):
@@ -132,47 +137,37 @@ class HierarchicalALM(Optimizer):
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(f"block names must be unique; repeated: {sorted(dup)}")
-        if not (feasibility_tol > 0):
-            raise ValueError(f"feasibility_tol must be positive, got {feasibility_tol!r}")
 
-        self._sync = resolve(process_group)
         self.optimizer = optimizer
-        self.feasibility_tol = float(feasibility_tol)
+        self.feasibility_tol = positive_finite(feasibility_tol, "feasibility_tol")
         self.check_values = bool(check_values)
+        self._sync = sync_for(process_group)
         self._blocks: dict[str, ConstraintBlock] = {b.name: b for b in blocks}
         priorities = sorted({b.priority for b in blocks})
-        self._level: dict[str, int] = {b.name: priorities.index(b.priority) for b in blocks}
+        self._levels: list[list[str]] = [[b.name for b in blocks if b.priority == p] for p in priorities]
+        self._level_of: dict[str, int] = {n: k for k, level in enumerate(self._levels) for n in level}
         defaults = default_schedules(len(priorities))
-        self._schedule: dict[str, Schedule] = {
-            b.name: b.penalty if b.penalty is not None else defaults[self._level[b.name]] for b in blocks
+        self._schedules: dict[str, Schedule] = {
+            b.name: b.penalty if b.penalty is not None else defaults[self._level_of[b.name]] for b in blocks
         }
         if device is None:
             device = next((p.device for g in optimizer.param_groups for p in g["params"]), torch.device("cpu"))
         self._device = torch.device(device)
         self._tables = {b.name: MultiplierTable(b, self._device) for b in blocks}
-        self._i = 0
-        gammas = self._penalties_at(0)
-        self._gamma_value = gammas
-        self._gamma = {n: torch.tensor(g, dtype=self._blocks[n].dtype, device=self._device) for n, g in gammas.items()}
-        self._last: dict[str, tuple[Tensor, int]] = {}
+        self._penalties = Penalties(self._blocks, self._device)
+        self._penalties.set(self._penalties_at(0))
+        self._state = OuterState()
         if multipliers:
             self._set_initial(multipliers)
 
-        # torch.optim.Optimizer bookkeeping, without re-registering the base's parameters:
+        # torch.optim.Optimizer's bookkeeping, without registering the base's parameters a second time:
         # param_groups, state and defaults are the base optimizer's (properties below).
-        for hooks in (
-            "_optimizer_step_pre_hooks",
-            "_optimizer_step_post_hooks",
-            "_optimizer_state_dict_pre_hooks",
-            "_optimizer_state_dict_post_hooks",
-            "_optimizer_load_state_dict_pre_hooks",
-            "_optimizer_load_state_dict_post_hooks",
-        ):
+        for hooks in _HOOKS:
             setattr(self, hooks, OrderedDict())
         self._patch_step_function()
 
         if check_schedules:
-            levels = [[(n, self._schedule[n]) for n in names if self._level[n] == p] for p in range(len(priorities))]
+            levels = [[(n, self._schedules[n]) for n in level] for level in self._levels]
             for msg in check_hierarchy(levels):
                 warnings.warn(msg, ScheduleWarning, stacklevel=2)
 
@@ -201,16 +196,17 @@ class HierarchicalALM(Optimizer):
 
     def __repr__(self) -> str:
         blocks = ", ".join(
-            f"{n}(level={self._level[n]}, {self._blocks[n].cone!r}, penalty={self._schedule[n]!r})"
-            for n in self._blocks
+            f"{n}(level={self._level_of[n]}, {b.cone!r}, penalty={self._schedules[n]!r})"
+            for n, b in self._blocks.items()
         )
-        return f"{type(self).__name__}(outer_iteration={self._i}, blocks=[{blocks}], optimizer={self.optimizer!r})"
+        name, i = type(self).__name__, self.outer_iteration
+        return f"{name}(outer_iteration={i}, blocks=[{blocks}], optimizer={self.optimizer!r})"
 
     # ------------------------------------------------------------------ accessors
     @property
     def outer_iteration(self) -> int:
         """The outer counter ``i``: how many multiplier updates were committed."""
-        return self._i
+        return self._state.iteration
 
     @property
     def blocks(self) -> tuple[ConstraintBlock, ...]:
@@ -219,15 +215,14 @@ class HierarchicalALM(Optimizer):
     @property
     def levels(self) -> list[list[str]]:
         """Block names per level, highest priority first."""
-        n = max(self._level.values()) + 1
-        return [[b for b, p in self._level.items() if p == k] for k in range(n)]
+        return [list(level) for level in self._levels]
 
     def level_of(self, name: str) -> int:
-        return self._level[self._known(name)]
+        return self._level_of[self._known(name)]
 
     def penalty(self, name: str) -> float:
         r"""The penalty :math:`\gamma_i` of a block at the current outer iteration."""
-        return self._gamma_value[self._known(name)]
+        return self._penalties.values[self._known(name)]
 
     def multipliers(self, name: str) -> Tensor:
         """A copy of a block's multipliers, in the block's shape (paper's sign: ``λ ∈ -K°``)."""
@@ -235,14 +230,11 @@ class HierarchicalALM(Optimizer):
 
     def to(self, device: torch.device | str) -> HierarchicalALM:
         """Move the multiplier tables (not the parameters) to ``device``; returns ``self``."""
-        device = torch.device(device)
-        for t in self._tables.values():
-            t.device = device
-            if t.values is not None:
-                t.values = t.values.to(device)
-        self._gamma = {n: g.to(device) for n, g in self._gamma.items()}
-        self._last = {n: (s.to(device), r) for n, (s, r) in self._last.items()}
-        self._device = device
+        self._device = torch.device(device)
+        for table in self._tables.values():
+            table.to(self._device)
+        self._penalties.to(self._device)
+        self._state = self._state.to(self._device)
         return self
 
     # ------------------------------------------------------------------ the algorithm
@@ -268,12 +260,12 @@ class HierarchicalALM(Optimizer):
         parsed = self._parse(residuals)
         if self.check_values:
             for name, rows in parsed.items():
-                self._tables[name].check_values(rows)
+                check_values(self._blocks[name], rows)
         total = self._objective_term(objective)
         for name, rows in parsed.items():
             self._tables[name].allocate(rows.shape)
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
-                rows = Rows(self._sync.mean(rows.c), None, rows.shape)
+                rows = rows.with_values(self._sync.mean(rows.values))
             total = total + self._term(name, rows)
         return total
 
@@ -296,7 +288,8 @@ class HierarchicalALM(Optimizer):
         Nothing is written if a chunk fails, a block was never given, or a row
         is given twice.
         """
-        return OuterUpdate(self)
+        parse_some = partial(self._parse, require_all=False)
+        return OuterUpdate(self._blocks, parse_some, self._evaluate, self._commit, defer_dense=self._sync is not None)
 
     def report(self, residuals: Mapping[str, Residual] | None = None) -> Report:
         """Diagnostics per block and level; changes nothing.
@@ -307,42 +300,20 @@ class HierarchicalALM(Optimizer):
                 current multipliers and penalties.
         """
         if residuals is None:
-            stats = self._last
-            source = "last update"
+            figures, source = self._state.figures, "last update"
         else:
-            stats = {}
+            figures = {}
             for name, rows in self._parse(residuals).items():
-                self._tables[name].check_values(rows)
-                stats[name] = (self._evaluate(name, rows)[1], rows.c.shape[0])
+                check_values(self._blocks[name], rows)
+                figures[name] = self._evaluate(name, rows).stats
             source = "residuals"
-        levels = []
-        for k, names in enumerate(self.levels):
-            reports = []
-            for n in names:
-                table = self._tables[n]
-                lam_norm = 0.0 if table.values is None else float(table.values.norm())
-                s, r = stats.get(n, (None, 0))
-                v = [float("nan")] * 4 if s is None else s.tolist()
-                reports.append(
-                    BlockReport(
-                        name=n,
-                        priority=self._blocks[n].priority,
-                        level=k,
-                        penalty=self._gamma_value[n],
-                        rows=r,
-                        violation_norm=v[0] ** 0.5,
-                        violation_max=v[1],
-                        shift_norm=v[2] ** 0.5,
-                        shift_max=v[3],
-                        multiplier_norm=lam_norm,
-                    )
-                )
-            if any(n not in stats for n in names):
-                status = "unknown"
-            else:
-                status = "infeasible" if max(b.shift_max for b in reports) > self.feasibility_tol else "feasible"
-            levels.append(LevelReport(k, self._blocks[names[0]].priority, tuple(reports), status))
-        return Report(self._i, tuple(levels), self.feasibility_tol, source)
+        penalty, norm = self._penalties.values, self._multiplier_norm
+        levels = [
+            [BlockReport.from_stats(n, self._blocks[n].priority, k, penalty[n], figures.get(n), norm(n)) for n in names]
+            for k, names in enumerate(self._levels)
+        ]
+        given = [all(n in figures for n in names) for names in self._levels]
+        return assemble(levels, given, self.feasibility_tol, self.outer_iteration, source, type(self).__name__)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
@@ -352,14 +323,14 @@ class HierarchicalALM(Optimizer):
         """
         return {
             "format_version": FORMAT_VERSION,
-            "outer_iteration": self._i,
+            "outer_iteration": self.outer_iteration,
             "optimizer": self.optimizer.state_dict(),
             "blocks": {
                 n: {"shape": None if t.shape is None else list(t.shape), "priority": self._blocks[n].priority}
                 for n, t in self._tables.items()
             },
-            "multipliers": {n: None if t.values is None else t.external().clone() for n, t in self._tables.items()},
-            "last_update": {n: [s.clone(), r] for n, (s, r) in self._last.items()},
+            "multipliers": {n: t.dump() for n, t in self._tables.items()},
+            "last_update": {n: [s.values.clone(), s.rows] for n, s in self._state.figures.items()},
         }
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:  # type: ignore[override]
@@ -378,43 +349,86 @@ class HierarchicalALM(Optimizer):
         i = state_dict["outer_iteration"]
         if isinstance(i, bool) or not isinstance(i, int) or i < 0:
             raise ValueError(f"state dict outer_iteration must be a non-negative int, got {i!r}")
-        new_values: dict[str, tuple[tuple[int, ...], Tensor] | None] = {}
-        for n, lam in saved.items():
-            table = self._tables[n]
-            if lam is None:
-                if table.shape is not None and self._blocks[n].shape is None:
-                    raise ValueError(f"block {n!r}: the state dict has no multipliers but this table has shape")
-                new_values[n] = None
-                continue
-            if not isinstance(lam, Tensor):
-                raise ValueError(f"block {n!r}: saved multipliers are not a tensor")
-            want = table.shape if table.shape is not None else tuple(lam.shape)
-            if tuple(lam.shape) != want:
-                raise ValueError(f"block {n!r}: saved multipliers have shape {tuple(lam.shape)}, the block has {want}")
-            if not bool(torch.isfinite(lam).all()):
-                raise ValueError(f"block {n!r}: saved multipliers contain NaN or Inf")
-            values = lam.to(device=self._device, dtype=self._blocks[n].dtype).reshape(table.internal_shape(want))
-            new_values[n] = (want, values.clone())
-        last = {}
+        tables = {n: self._tables[n].check(lam) for n, lam in saved.items()}
+        figures = {}
         for n, (s, r) in dict(state_dict["last_update"]).items():
             if n not in self._blocks or not isinstance(s, Tensor) or s.shape != (4,):
                 raise ValueError(f"state dict 'last_update' entry {n!r} is malformed")
-            last[n] = (s.to(device=self._device, dtype=self._blocks[n].dtype), int(r))
-        gammas = self._penalties_at(i)
+            figures[n] = RowStats(s.to(device=self._device, dtype=self._blocks[n].dtype), int(r))
+        penalties = self._penalties_at(i)
         self.optimizer.load_state_dict(state_dict["optimizer"])  # validates before it writes
-        for n, new in new_values.items():
-            table = self._tables[n]
-            if new is None:
-                table.shape, table.values = self._blocks[n].shape, None
-                if table.shape is not None:
-                    table.allocate(table.shape)
-            else:
-                table.shape, table.values = new
-        self._i = i
-        self._set_penalties(gammas)
-        self._last = last
+        for n, checked in tables.items():
+            self._tables[n].load(checked)
+        self._state = OuterState(i, figures)
+        self._penalties.set(penalties)
+
+    # ------------------------------------------------------------------ the variant's hooks
+    def _objective_term(self, objective: Tensor) -> Tensor:
+        """The objective's part of :meth:`lagrangian`."""
+        return objective
+
+    def _term(self, name: str, rows: Rows) -> Tensor:
+        """A block's part of :meth:`lagrangian`."""
+        block = self._blocks[name]
+        lam = self._tables[name].gather(rows)
+        return F.penalty_term(rows.values, lam, self._penalties.tensors[name], block.cone, block.reduction)
+
+    def _evaluate(self, name: str, rows: Rows) -> ChunkResult:
+        """The new multipliers of ``rows`` and their report figures; pure (writes nothing)."""
+        block, gamma = self._blocks[name], self._penalties.tensors[name]
+        lam = self._tables[name].gather(rows)
+        with torch.no_grad():
+            c = rows.values.detach()
+            new = F.multiplier_update(c, lam, gamma, block.cone)
+            stats = RowStats.of(block.cone.displacement(c), F.shift_estimate(c, lam, gamma, block.cone))
+        return ChunkResult(rows.index, new, stats)
+
+    def _advance(self, results: Mapping[str, list[ChunkResult]]) -> None:
+        """Called once an outer update is committed (``i`` already advanced), with its chunks; a variant's state."""
 
     # ------------------------------------------------------------------ internals
+    def _commit(self, staged: Staged) -> None:
+        """Write an outer update: every check first (nothing written if one fails), then tables, state, penalties.
+
+        Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
+        blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
+        """
+        missing = [n for n in self._blocks if n not in staged.names()]
+        if missing:
+            raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
+        penalties = self._penalties_at(self.outer_iteration + 1)
+        results = {n: list(chunks) for n, chunks in staged.results.items()}
+        shared: dict[str, Tensor] = {}  # under a process group: indexed blocks' new tables, all ranks' rows in them
+        sync = self._sync
+        if sync is not None:
+            sync.check_same(sorted((n, staged.shapes[n], n in staged.pending) for n in staged.names()))
+            for name, rows in staged.pending.items():
+                results.setdefault(name, []).append(self._evaluate(name, rows.with_values(sync.mean_(rows.values))))
+        figures = {n: reduce(RowStats.merge, (c.stats for c in chunks)) for n, chunks in results.items()}
+        if sync is not None:
+            for name, chunks in results.items():
+                if name in staged.pending:
+                    continue  # a dense block's figures and multipliers are the same on every rank already
+                table = self._tables[name]
+                current = table.values
+                if current is None:
+                    current = torch.zeros(table_shape(self._blocks[name], staged.shapes[name]),
+                                          dtype=self._blocks[name].dtype, device=self._device)  # fmt: skip
+                shared[name] = sync.share_rows(current, [(c.index, c.multipliers) for c in chunks], name)
+                figures[name] = sync.reduce_stats(figures[name])
+        # everything is checked: write
+        for name, chunks in results.items():
+            table = self._tables[name]
+            table.allocate(staged.shapes[name])
+            if name in shared:
+                table.write(None, shared[name])
+            else:
+                for chunk in chunks:
+                    table.write(chunk.index, chunk.multipliers)
+        self._state = OuterState(self.outer_iteration + 1, figures)
+        self._penalties.set(penalties)
+        self._advance(results)
+
     def _known(self, name: str) -> str:
         if name not in self._blocks:
             raise KeyError(f"unknown block {name!r}; blocks are {list(self._blocks)}")
@@ -432,188 +446,27 @@ class HierarchicalALM(Optimizer):
                 raise KeyError(
                     f"missing block(s) {missing}: give every block (an empty (rows, index) pair for none of its rows)"
                 )
-        return {n: self._tables[n].parse(residuals[n]) for n in self._blocks if n in residuals}
-
-    # Hooks of the algorithm, overridden by variants (:class:`lexalm.staged.StagedALM`).
-    def _objective_term(self, objective: Tensor) -> Tensor:
-        return objective
-
-    def _term(self, name: str, rows: Rows) -> Tensor:
-        """A block's contribution to :meth:`lagrangian`."""
-        block = self._blocks[name]
-        lam = self._tables[name].gather(rows)
-        return F.penalty_term(rows.c, lam, self._gamma[name], block.cone, block.reduction)
-
-    def _evaluate(self, name: str, rows: Rows) -> tuple[Tensor, Tensor, Any]:
-        """New multipliers of ``rows``, their :func:`~lexalm.report.row_stats`, and anything else a variant stages."""
-        block, gamma = self._blocks[name], self._gamma[name]
-        lam = self._tables[name].gather(rows)
-        with torch.no_grad():
-            c = rows.c.detach()
-            new = F.multiplier_update(c, lam, gamma, block.cone)
-            stats = row_stats(block.cone.displacement(c), F.shift_estimate(c, lam, gamma, block.cone))
-        return new, stats, None
-
-    def _on_commit(self, extras: dict[str, list[tuple[Tensor | None, Any]]]) -> None:
-        """Called once an outer update's multipliers are written, before ``i`` advances."""
+        return {
+            n: parse(b, self._tables[n].shape, residuals[n], self._tables[n].device)
+            for n, b in self._blocks.items()
+            if n in residuals
+        }
 
     def _penalties_at(self, i: int) -> dict[str, float]:
-        return {n: evaluate(s, i, n) for n, s in self._schedule.items()}
+        return {n: penalty_at(s, i, n) for n, s in self._schedules.items()}
 
-    def _set_penalties(self, gammas: dict[str, float]) -> None:
-        self._gamma_value = gammas
-        for n, g in gammas.items():
-            self._gamma[n].fill_(g)
+    def _multiplier_norm(self, name: str) -> float:
+        values = self._tables[name].values
+        return 0.0 if values is None else float(values.norm())
 
     def _set_initial(self, multipliers: Mapping[str, Tensor]) -> None:
+        checked = {}
         for n, lam in multipliers.items():
             table = self._tables[self._known(n)]
             if table.shape is None:
                 raise ValueError(f"block {n!r}: initial multipliers need a declared shape=")
             if not isinstance(lam, Tensor) or tuple(lam.shape) != table.shape:
                 raise ValueError(f"block {n!r}: initial multipliers must be a tensor of shape {table.shape}")
-            lam = lam.to(device=self._device, dtype=self._blocks[n].dtype)
-            if not bool(torch.isfinite(lam).all()):
-                raise ValueError(f"block {n!r}: initial multipliers contain NaN or Inf")
-            cone = self._blocks[n].cone
-            if isinstance(cone, Cone) and not torch.allclose(cone.project_polar(-lam), -lam, atol=1e-12, rtol=1e-6):
-                raise ValueError(f"block {n!r}: initial multipliers must lie in -K° (the paper's sign) for {cone!r}")
-        for n, lam in multipliers.items():
-            table = self._tables[n]
-            table.values = (
-                lam.to(device=self._device, dtype=self._blocks[n].dtype)
-                .reshape(
-                    table.internal_shape(table.shape)  # type: ignore[arg-type]
-                )
-                .clone()
-            )
-
-
-@dataclass
-class _Chunk:
-    """One staged chunk of a block: its new multipliers and figures, or (a dense residual under a process group)
-    its rows, evaluated at commit once averaged over the ranks."""
-
-    index: Tensor | None
-    new: Tensor | None = None
-    stats: Tensor | None = None
-    extra: Any = None
-    count: int = 0
-    pending: Rows | None = None
-
-
-class OuterUpdate:
-    """A staged outer update, committed as one outer iteration (see :meth:`HierarchicalALM.outer_update`).
-
-    Example:
-        >>> import torch
-        >>> from lexalm import ConstraintBlock, HierarchicalALM, cones
-        >>> x = torch.zeros(1, requires_grad=True)
-        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
-        ...     ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")])
-        >>> with alm.outer_update() as update:
-        ...     update.add({"r": (torch.tensor([1.0, 2.0]), torch.tensor([0, 1]))})
-        ...     update.add({"r": (torch.tensor([3.0, -1.0]), torch.tensor([2, 3]))})
-        >>> alm.outer_iteration, alm.multipliers("r").tolist()
-        (1, [-1.0, -2.0, -3.0, -0.0])
-    """
-
-    def __init__(self, alm: HierarchicalALM) -> None:
-        self._alm = alm
-        self._open = True
-        self._staged: dict[str, list[_Chunk]] = {}
-        self._seen: dict[str, Tensor] = {}
-        self._shapes: dict[str, tuple[int, ...]] = {}
-
-    def add(self, residuals: Mapping[str, Residual]) -> None:
-        """Validate and stage one chunk: residuals of some blocks, some rows each."""
-        if not self._open:
-            raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
-        alm = self._alm
-        parsed = alm._parse(residuals, require_all=False)
-        masks: dict[str, Tensor] = {}
-        for name, rows in parsed.items():
-            table = alm._tables[name]
-            if name in self._shapes and rows.shape != self._shapes[name]:
-                earlier = self._shapes[name]
-                raise ValueError(f"block {name!r}: shape {rows.shape} differs from an earlier chunk's {earlier}")
-            table.check_values(rows)
-            if name in self._staged:  # a later chunk of this block: its rows must be new
-                mask = self._seen.get(name)
-                if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask
-                    n = table.internal_shape(rows.shape)[0]
-                    mask = torch.zeros(n, dtype=torch.bool, device=rows.c.device)
-                    for earlier in self._staged[name]:
-                        mask[slice(None) if earlier.index is None else earlier.index] = True
-                hit = mask if rows.index is None else mask[rows.index]
-                if bool(hit.any()):
-                    first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
-                    raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
-                masks[name] = mask
-        for name, rows in parsed.items():  # all checked: evaluate and stage
-            if alm._sync is not None and rows.index is None:  # averaged over the ranks first, at commit
-                chunk = _Chunk(None, pending=Rows(rows.c.detach().clone(), None, rows.shape))
-            else:
-                chunk = _Chunk(rows.index, *alm._evaluate(name, rows), count=rows.c.shape[0])
-            self._staged.setdefault(name, []).append(chunk)
-            self._shapes[name] = rows.shape
-            if name in masks:
-                masks[name][slice(None) if rows.index is None else rows.index] = True
-                self._seen[name] = masks[name]
-
-    def commit(self) -> None:
-        """Write every staged row, advance the counter, compute the next penalties.
-
-        Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
-        blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
-        """
-        if not self._open:
-            raise RuntimeError("this outer update is closed")
-        self._open = False
-        alm, sync = self._alm, self._alm._sync
-        missing = [n for n in alm._blocks if n not in self._staged]
-        if missing:
-            raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
-        gammas = alm._penalties_at(alm._i + 1)
-        if sync is not None:
-            sync.check_same(sorted((n, self._shapes[n], chunks[0].index is None) for n, chunks in self._staged.items()))
-            for name, chunks in self._staged.items():
-                for chunk in chunks:
-                    if chunk.pending is not None:
-                        rows = Rows(sync.mean_(chunk.pending.c), None, chunk.pending.shape)
-                        chunk.new, chunk.stats, chunk.extra = alm._evaluate(name, rows)
-                        chunk.count = rows.c.shape[0]
-        tables: dict[str, Tensor] = {}
-        stats: dict[str, tuple[Tensor, int]] = {}
-        for name, chunks in self._staged.items():
-            table = alm._tables[name]
-            table.allocate(self._shapes[name])
-            assert table.values is not None
-            figures = chunks[0].stats
-            for chunk in chunks[1:]:
-                figures = merge_stats(figures, chunk.stats)
-            stats[name] = (figures, sum(chunk.count for chunk in chunks))
-            values, written = table.values, [(c.index, c.new) for c in chunks if c.index is not None]
-            if chunks[0].index is None:
-                values = chunks[0].new
-            elif sync is not None:
-                values = sync.rows(values, written, name)  # a new table: written below, once all is checked
-                stats[name] = sync.stats(*stats[name])  # dense blocks' figures are the same on every rank already
-            else:  # nothing can fail from here on without a process group: write in place
-                for index, new in written:
-                    values.index_copy_(0, index, new)
-            tables[name] = values
-        for name, values in tables.items():  # everything checked: write
-            alm._tables[name].values = values
-        alm._on_commit({n: [(c.index, c.extra) for c in chunks] for n, chunks in self._staged.items()})
-        alm._i += 1
-        alm._set_penalties(gammas)
-        alm._last = stats
-
-    def __enter__(self) -> OuterUpdate:
-        return self
-
-    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        if exc_type is None:
-            self.commit()
-        self._open = False
+            checked[n] = table.check(lam, "initial multipliers", check_sign=True)
+        for n, value in checked.items():
+            self._tables[n].load(value)

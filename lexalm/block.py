@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import math
+import numbers
 from dataclasses import dataclass, field
 from typing import get_args
 
 import torch
 
+from ._checks import positive_finite
 from .cones import ConvexSet
 from .functional import Reduction
 from .schedules import Constant, Schedule
@@ -63,10 +64,8 @@ class ConstraintBlock:
         if self.reduction not in get_args(Reduction):
             raise ValueError(f"{where}: reduction must be 'mean' or 'sum', got {self.reduction!r}")
         penalty = self.penalty
-        if isinstance(penalty, (int, float)) and not isinstance(penalty, bool):
-            if not (math.isfinite(penalty) and penalty > 0):
-                raise ValueError(f"{where}: penalty must be positive and finite, got {penalty!r}")
-            object.__setattr__(self, "penalty", Constant(float(penalty)))
+        if isinstance(penalty, numbers.Real) and not isinstance(penalty, bool):
+            object.__setattr__(self, "penalty", Constant(positive_finite(penalty, f"{where}: penalty")))
         elif penalty is not None and not callable(penalty):
             raise TypeError(f"{where}: penalty must be a float, a callable i -> float, or None")
         if self.shape is not None:

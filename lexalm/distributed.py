@@ -28,11 +28,15 @@ that raises before a collective leaves the others waiting until then.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.distributed as dist
 from torch import Tensor
 
-__all__ = ["Sync", "resolve"]
+from .report import RowStats
+
+__all__ = ["Sync", "resolve", "sync_for"]
 
 
 class Sync:
@@ -68,7 +72,7 @@ class Sync:
                     "(every rank must give the same blocks with the same shapes)"
                 )
 
-    def rows(self, values: Tensor, chunks: list[tuple[Tensor, Tensor]], name: str) -> Tensor:
+    def share_rows(self, values: Tensor, chunks: list[tuple[Tensor, Tensor]], name: str) -> Tensor:
         """The table after every rank writes its ``(index, new)`` rows: one all-reduce of the changes.
 
         Raises ValueError (on every rank, before anything changes) if two ranks give the same row.
@@ -85,13 +89,14 @@ class Sync:
         dist.all_reduce(delta, op=dist.ReduceOp.SUM, group=self.group)
         return values + delta
 
-    def stats(self, stats: Tensor, rows: int) -> tuple[Tensor, int]:
-        """Reduce :func:`lexalm.report.row_stats` figures: sums of squares add, maxima take the max."""
-        sums = torch.stack([stats[0], stats[2], torch.tensor(float(rows), dtype=stats.dtype, device=stats.device)])
-        maxima = torch.stack([stats[1], stats[3]])
+    def reduce_stats(self, stats: RowStats) -> RowStats:
+        """The figures of every rank's rows together: sums of squares and row counts add, maxima take the max."""
+        v = stats.values
+        sums = torch.stack([v[0], v[2], torch.tensor(float(stats.rows), dtype=v.dtype, device=v.device)])
+        maxima = torch.stack([v[1], v[3]])
         dist.all_reduce(sums, op=dist.ReduceOp.SUM, group=self.group)
         dist.all_reduce(maxima, op=dist.ReduceOp.MAX, group=self.group)
-        return torch.stack([sums[0], maxima[0], sums[1], maxima[1]]), round(float(sums[2]))
+        return RowStats(torch.stack([sums[0], maxima[0], sums[1], maxima[1]]), round(float(sums[2])))
 
 
 class _AllReduceSum(torch.autograd.Function):
@@ -111,8 +116,11 @@ class _AllReduceSum(torch.autograd.Function):
         return dx, None
 
 
-def resolve(process_group: object) -> Sync | None:
-    """``"auto"``: the default group if one is initialized with more than one rank; ``None``: no sync; or a group."""
+def sync_for(process_group: object) -> Sync | None:
+    """The :class:`Sync` of a ``process_group`` argument, or ``None`` for none.
+
+    ``"auto"``: the default group if one is initialized with more than one rank; ``None``: no sync; or a group.
+    """
     if process_group is None:
         return None
     if isinstance(process_group, str):
@@ -122,3 +130,9 @@ def resolve(process_group: object) -> Sync | None:
             return None
         return Sync(None)
     return Sync(process_group)  # type: ignore[arg-type]
+
+
+def resolve(process_group: object) -> Sync | None:
+    """Deprecated name of :func:`sync_for`."""
+    warnings.warn("lexalm.distributed.resolve is now sync_for", DeprecationWarning, stacklevel=2)
+    return sync_for(process_group)

@@ -22,6 +22,7 @@ most texts report :math:`\mu = -\lambda`).
 
 from __future__ import annotations
 
+import warnings
 from typing import Literal
 
 from torch import Tensor
@@ -35,22 +36,31 @@ __all__ = [
     "displacement",
     "distance_term",
     "multiplier_update",
+    "penalized_displacement",
     "penalty_term",
     "row_norms",
     "shift_estimate",
 ]
 
 
-def displacement(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:
-    r""":math:`d = z - P_{\mathcal K}(z)` at the shifted point :math:`z = c - \lambda/\gamma`.
+def penalized_displacement(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:
+    r""":math:`d = z - P_{\mathcal K}(z)` at the shifted point :math:`z = c - \lambda/\gamma`: what the penalty squares.
+
+    (:meth:`ConvexSet.displacement <lexalm.cones.ConvexSet.displacement>` is the same at :math:`\lambda = 0`.)
 
     Example:
         >>> import torch
         >>> from lexalm import cones, functional as F
-        >>> F.displacement(torch.tensor([1.0]), torch.tensor([-2.0]), 2.0, cones.Nonpositive()).tolist()
+        >>> F.penalized_displacement(torch.tensor([1.0]), torch.tensor([-2.0]), 2.0, cones.Nonpositive()).tolist()
         [2.0]
     """
     return cone.displacement(c - lam / gamma)
+
+
+def displacement(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:
+    """Deprecated name of :func:`penalized_displacement`."""
+    warnings.warn("lexalm.functional.displacement is now penalized_displacement", DeprecationWarning, stacklevel=2)
+    return penalized_displacement(c, lam, gamma, cone)
 
 
 def penalty_term(
@@ -129,7 +139,7 @@ def multiplier_update(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: Conve
         >>> F.multiplier_update(torch.tensor([1.0, -3.0]), torch.zeros(2), 2.0, cones.Nonpositive()).tolist()
         [-2.0, -0.0]
     """
-    return -gamma * displacement(c, lam, gamma, cone)
+    return -gamma * penalized_displacement(c, lam, gamma, cone)
 
 
 def shift_estimate(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> Tensor:

@@ -1,162 +1,162 @@
-"""Multiplier tables and the validation of residual input.
+"""One block's table of per-row values: its multipliers (or, for :class:`~lexalm.StagedALM`, its shifts).
 
-A block's multipliers live in one table of the full residual's shape. Inside,
-every table has a row dim: a block without one (a single cone, a scalar) is
-stored as one row, shape ``(1, *shape)``, and shown in its own shape.
+The table owns its tensor: only its own methods write it. It has the full
+residual's shape, stored with a row dim (see :func:`lexalm.residuals.table_shape`),
+and is allocated, as zeros, once that shape is known.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from .block import ConstraintBlock
+from .cones import Cone
+from .residuals import Rows, table_shape
 
-__all__ = ["MultiplierTable", "Residual", "Rows"]
-
-Residual = Tensor | tuple[Tensor, Tensor]
-"""A full residual tensor of the block's shape, or a pair ``(rows, index)``."""
+__all__ = ["Checked", "MultiplierTable"]
 
 
-@dataclass(frozen=True)
-class Rows:
-    """Parsed residual rows of one block.
+class Checked(NamedTuple):
+    """A value checked by :meth:`MultiplierTable.check`, ready for :meth:`MultiplierTable.load`.
 
     Attributes:
-        c: Shape ``(R, *row)``, in the table's dtype.
-        index: The rows' numbers in the table (1-D int64), or ``None`` for all rows.
-        shape: The block's full (external) residual shape.
+        shape: The block's full residual shape (``None``: not known, the table stays empty).
+        values: The table in its internal layout, on the table's device and in its dtype.
     """
 
-    c: Tensor
-    index: Tensor | None
-    shape: tuple[int, ...]
+    shape: tuple[int, ...] | None
+    values: Tensor | None
 
 
 class MultiplierTable:
-    """The multipliers of one block, with the checks of what is given for it.
+    """The per-row values of one block.
 
     Args:
         block: The block's declaration.
         device: Where the table lives.
+        kind: What the values are, for messages (``"multipliers"``, ``"shifts"``, ...). Multipliers are
+            checked to lie in :math:`-\\mathcal K^\\circ` (the paper's sign) when loaded.
     """
 
-    def __init__(self, block: ConstraintBlock, device: torch.device) -> None:
+    def __init__(self, block: ConstraintBlock, device: torch.device | str, kind: str = "multipliers") -> None:
         self.block = block
-        self.device = torch.device(device)
-        self.shape: tuple[int, ...] | None = None
-        self.values: Tensor | None = None  # internal layout (n_rows, *row)
+        self.kind = kind
+        self._device = torch.device(device)
+        self._shape: tuple[int, ...] | None = None
+        self._values: Tensor | None = None  # internal layout (rows, *row)
         if block.shape is not None:
             self.allocate(block.shape)
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def shape(self) -> tuple[int, ...] | None:
+        """The block's full residual shape, once known."""
+        return self._shape
+
+    @property
+    def device(self) -> torch.device:
+        return self._device
+
+    @property
+    def values(self) -> Tensor | None:
+        """The table in its internal layout ``(rows, *row)`` (``None`` until allocated); read it, never write it."""
+        return self._values
 
     @property
     def where(self) -> str:
         return f"block {self.block.name!r}"
 
-    @property
-    def has_rows(self) -> bool:
-        return self.shape is not None and self.block.has_rows(self.shape)
+    def gather(self, rows: Rows) -> Tensor:
+        """The values of ``rows`` (zeros, and nothing allocated, if the table is not allocated yet)."""
+        if self._values is None:
+            return torch.zeros_like(rows.values)
+        return self._values if rows.index is None else self._values.index_select(0, rows.index)
 
-    def internal_shape(self, shape: tuple[int, ...]) -> tuple[int, ...]:
-        return shape if self.block.has_rows(shape) else (1, *shape)
+    def external(self) -> Tensor:
+        """The table in the block's own shape (a view)."""
+        if self._values is None:
+            raise RuntimeError(f"{self.where}: its shape is not known yet (no residual given, no shape=)")
+        return self._values.reshape(self._shape)  # type: ignore[arg-type]
 
+    def dump(self) -> Tensor | None:
+        """A copy in the block's shape, for a state dict (``None`` if not allocated)."""
+        return None if self._values is None else self.external().clone()
+
+    # ------------------------------------------------------------------ writing
     def allocate(self, shape: tuple[int, ...]) -> None:
         """Create the zero table once the shape is known (no-op if it exists)."""
-        if self.values is None:
-            self.shape = tuple(shape)
-            self.values = torch.zeros(self.internal_shape(self.shape), dtype=self.block.dtype, device=self.device)
+        if self._values is None:
+            self._shape = tuple(shape)
+            internal = table_shape(self.block, self._shape)
+            self._values = torch.zeros(internal, dtype=self.block.dtype, device=self._device)
 
-    def external(self, values: Tensor | None = None) -> Tensor:
-        """``values`` (default: the table) in the block's own shape."""
-        v = self.values if values is None else values
-        if v is None:
-            raise RuntimeError(f"{self.where}: its shape is not known yet (no residual given, no shape=)")
-        return v.reshape(self.shape)
-
-    def gather(self, rows: Rows) -> Tensor:
-        """The multipliers of ``rows`` (zeros if the table is not allocated yet)."""
-        if self.values is None:
-            return torch.zeros_like(rows.c)
-        return self.values if rows.index is None else self.values.index_select(0, rows.index)
-
-    def parse(self, value: Residual) -> Rows:
-        """Structural checks that need no host synchronization; changes nothing.
-
-        Raises:
-            TypeError, ValueError: naming the block and what is wrong.
-        """
-        if isinstance(value, Tensor):
-            c, index = value, None
-        elif isinstance(value, (tuple, list)) and len(value) == 2:
-            c, index = value
-        else:
-            raise TypeError(f"{self.where}: give a residual tensor or a pair (rows, index), got {type(value).__name__}")
-        if not isinstance(c, Tensor) or not c.is_floating_point():
-            raise TypeError(f"{self.where}: the residual must be a floating-point tensor, got {_describe(c)}")
-        if c.device != self.device:
-            raise ValueError(
-                f"{self.where}: residual is on {c.device} but the multipliers are on {self.device} "
-                "(move one with .to(device))"
-            )
+    def write(self, index: Tensor | None, new: Tensor) -> None:
+        """Write rows ``index`` with ``new``; ``index=None``: ``new`` becomes the whole (allocated) table (taken, not
+        copied: pass a tensor nobody else holds)."""
+        if self._values is None:
+            raise RuntimeError(f"{self.where}: write to a table that is not allocated")
         if index is None:
-            shape = tuple(c.shape)
-            if self.shape is None:
-                try:
-                    self.block.cone.check_shape(shape)
-                except ValueError as err:
-                    raise ValueError(f"{self.where}: {err}") from None
-            elif shape != self.shape:
-                raise ValueError(f"{self.where}: residual has shape {shape}, the block's shape is {self.shape}")
-            c = c if self.block.has_rows(shape) else c.unsqueeze(0)
+            self._values = new.to(dtype=self.block.dtype).reshape(self._values.shape)
         else:
-            if self.shape is None:
-                raise ValueError(f"{self.where}: rows by index need a declared shape= (the number of rows)")
-            if not self.has_rows:
-                raise ValueError(
-                    f"{self.where}: shape {self.shape} has no row dim for {self.block.cone!r}; "
-                    "give the full residual, not (rows, index)"
-                )
-            if not isinstance(index, Tensor) or index.dtype != torch.long or index.ndim != 1:
-                raise TypeError(f"{self.where}: index must be a 1-D int64 (torch.long) tensor, got {_describe(index)}")
-            if index.device != self.device:
-                raise ValueError(f"{self.where}: index is on {index.device}, the multipliers on {self.device}")
-            want = (index.shape[0], *self.shape[1:])
-            if tuple(c.shape) != want:
-                raise ValueError(
-                    f"{self.where}: rows have shape {tuple(c.shape)}, expected {want} "
-                    f"({index.shape[0]} indices, row shape {self.shape[1:]})"
-                )
-            shape = self.shape
-        return Rows(c.to(self.block.dtype), index, shape)
+            self._values.index_copy_(0, index, new.to(self._values.dtype))
 
-    def check_values(self, rows: Rows) -> None:
-        """Value checks (these synchronize): finite residuals, indices in range and distinct.
+    def replace(self, values: Tensor) -> None:
+        """Replace the whole (allocated) table by ``values`` of its internal shape (kept, not copied)."""
+        if self._values is None or values.shape != self._values.shape:
+            raise RuntimeError(f"{self.where}: replacement of shape {tuple(values.shape)} for the table")
+        self._values = values
+
+    def clear(self) -> None:
+        """Back to the state of a new table: zeros of the declared shape, or nothing if none was declared."""
+        self._shape, self._values = None, None
+        if self.block.shape is not None:
+            self.allocate(self.block.shape)
+
+    def to(self, device: torch.device | str) -> None:
+        self._device = torch.device(device)
+        if self._values is not None:
+            self._values = self._values.to(self._device)
+
+    # ------------------------------------------------------------------ loading
+    def check(self, value: object, what: str | None = None, check_sign: bool = False) -> Checked:
+        """Check a saved or given value (block-shaped tensor, or ``None`` for an empty table); writes nothing.
+
+        Args:
+            value: The values in the block's shape, or ``None``.
+            what: How to name it in messages (default: ``"saved <kind>"``).
+            check_sign: Also require :math:`\\lambda\\in-\\mathcal K^\\circ` (multipliers of a cone).
 
         Raises:
-            ValueError: naming the block and the offending value.
+            ValueError: naming the block and what is wrong.
         """
-        finite = torch.isfinite(rows.c)
-        if not bool(finite.all()):
-            bad = (~finite).reshape(finite.shape[0], -1).any(dim=1).nonzero()[:, 0]
-            at = bad if rows.index is None else rows.index[bad]
-            raise ValueError(
-                f"{self.where}: residual has NaN or Inf in {bad.numel()} row(s), first at row {int(at[0])}"
-            )
-        if rows.index is None or rows.index.numel() == 0:
-            return
-        n = self.internal_shape(rows.shape)[0]
-        lo, hi = int(rows.index.min()), int(rows.index.max())
-        if lo < 0 or hi >= n:
-            raise ValueError(f"{self.where}: index out of range [0, {n}): min {lo}, max {hi}")
-        counts = torch.bincount(rows.index, minlength=n)
-        if bool((counts > 1).any()):
-            dup = int((counts > 1).nonzero()[0, 0])
-            raise ValueError(f"{self.where}: index has duplicates (row {dup} appears {int(counts[dup])} times)")
+        what = what or f"saved {self.kind}"
+        if value is None:
+            if self._shape is not None and self.block.shape is None:
+                raise ValueError(f"{self.where}: the {what} are empty but this table has a shape")
+            return Checked(self.block.shape, None)
+        if not isinstance(value, Tensor):
+            raise ValueError(f"{self.where}: {what} are not a tensor")
+        want = self._shape if self._shape is not None else tuple(value.shape)
+        if tuple(value.shape) != want:
+            raise ValueError(f"{self.where}: {what} have shape {tuple(value.shape)}, the block has {want}")
+        values = value.to(device=self._device, dtype=self.block.dtype)
+        if not bool(torch.isfinite(values).all()):
+            raise ValueError(f"{self.where}: {what} contain NaN or Inf (they must be finite)")
+        cone = self.block.cone
+        if (
+            check_sign
+            and isinstance(cone, Cone)
+            and not torch.allclose(cone.project_polar(-values), -values, atol=1e-12, rtol=1e-6)
+        ):
+            raise ValueError(f"{self.where}: {what} must lie in -K° (the paper's sign) for {cone!r}")
+        return Checked(want, values.reshape(table_shape(self.block, want)).clone())
 
-
-def _describe(x: object) -> str:
-    if isinstance(x, Tensor):
-        return f"tensor of dtype {x.dtype} and shape {tuple(x.shape)}"
-    return type(x).__name__
+    def load(self, checked: Checked) -> None:
+        """Write a value that :meth:`check` accepted."""
+        if checked.values is None:
+            self.clear()
+        else:
+            self._shape, self._values = checked.shape, checked.values

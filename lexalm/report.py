@@ -15,7 +15,7 @@ infeasible: the status is a statement about the current iterate.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -24,34 +24,55 @@ from torch import Tensor
 
 from .functional import row_norms
 
-__all__ = ["BlockReport", "LevelReport", "Report", "merge_stats", "row_stats"]
+__all__ = ["BlockReport", "LevelReport", "Report", "RowStats", "assemble"]
 
 Status = Literal["feasible", "infeasible", "unknown"]
 
 
-def row_stats(violation_vec: Tensor, shift_vec: Tensor) -> Tensor:
-    """``[sum violation², max violation, sum shift², max shift]`` over rows (0 for no rows), one tensor.
+@dataclass(frozen=True)
+class RowStats:
+    r"""The report's figures of some rows of one block, kept as one tensor so that reading them is one host sync.
+
+    Attributes:
+        values: ``[sum violation², max violation, sum shift², max shift]`` over the rows (zeros for none), where a
+            row's violation is :math:`\operatorname{dist}(c_r, \mathcal K)` and its shift the closest-feasible
+            shift estimate's norm.
+        rows: How many rows they cover.
 
     Example:
         >>> import torch
-        >>> from lexalm.report import row_stats
-        >>> row_stats(torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 1.0]])).tolist()
-        [25.0, 5.0, 1.0, 1.0]"""
-    v, s = row_norms(violation_vec), row_norms(shift_vec)
-    if v.numel() == 0:
-        return torch.zeros(4, dtype=v.dtype, device=v.device)
-    return torch.stack([v.square().sum(), v.max(), s.square().sum(), s.max()])
+        >>> from lexalm.report import RowStats
+        >>> a = RowStats.of(torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 1.0]]))
+        >>> a.values.tolist(), a.rows
+        ([25.0, 5.0, 1.0, 1.0], 1)
+        >>> a.merge(RowStats.of(torch.tensor([[6.0, 8.0]]), torch.tensor([[0.0, 0.5]]))).floats()
+        (125.0, 10.0, 1.25, 1.0)
+    """
 
+    values: Tensor
+    rows: int
 
-def merge_stats(a: Tensor, b: Tensor) -> Tensor:
-    """Combine two :func:`row_stats` of disjoint row sets.
+    @classmethod
+    def of(cls, violation: Tensor, shift: Tensor) -> RowStats:
+        """The figures of rows with displacements ``violation`` and shift vectors ``shift``, each ``(R, ...)``."""
+        v, s = row_norms(violation), row_norms(shift)
+        if v.numel() == 0:
+            return cls(torch.zeros(4, dtype=v.dtype, device=v.device), 0)
+        return cls(torch.stack([v.square().sum(), v.max(), s.square().sum(), s.max()]), v.shape[0])
 
-    Example:
-        >>> import torch
-        >>> from lexalm.report import merge_stats
-        >>> merge_stats(torch.tensor([1.0, 1.0, 0.0, 0.0]), torch.tensor([4.0, 2.0, 1.0, 1.0])).tolist()
-        [5.0, 2.0, 1.0, 1.0]"""
-    return torch.stack([a[0] + b[0], torch.maximum(a[1], b[1]), a[2] + b[2], torch.maximum(a[3], b[3])])
+    def merge(self, other: RowStats) -> RowStats:
+        """The figures of the union of two disjoint row sets."""
+        a, b = self.values, other.values
+        merged = torch.stack([a[0] + b[0], torch.maximum(a[1], b[1]), a[2] + b[2], torch.maximum(a[3], b[3])])
+        return RowStats(merged, self.rows + other.rows)
+
+    def to(self, device: torch.device | str) -> RowStats:
+        return RowStats(self.values.to(device), self.rows)
+
+    def floats(self) -> tuple[float, float, float, float]:
+        """The four figures as floats (one host sync)."""
+        a, b, c, d = self.values.tolist()
+        return a, b, c, d
 
 
 @dataclass(frozen=True)
@@ -83,6 +104,15 @@ class BlockReport:
     shift_norm: float
     shift_max: float
     multiplier_norm: float
+
+    @classmethod
+    def from_stats(
+        cls, name: str, priority: int, level: int, penalty: float, stats: RowStats | None, multiplier_norm: float
+    ) -> BlockReport:
+        """A block's report from its :class:`RowStats` (``None``: not given, figures NaN)."""
+        v = (math.nan,) * 4 if stats is None else stats.floats()
+        return cls(name, priority, level, penalty, 0 if stats is None else stats.rows,
+                   math.sqrt(v[0]), v[1], math.sqrt(v[2]), v[3], multiplier_norm)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -155,6 +185,7 @@ class Report:
     levels: tuple[LevelReport, ...]
     tol: float
     source: str
+    method: str = "HierarchicalALM"
 
     def __iter__(self) -> Iterator[LevelReport]:
         return iter(self.levels)
@@ -202,7 +233,7 @@ class Report:
                 )
         widths = [max(len(r[k]) for r in [head, *rows]) for k in range(len(head))]
         fmt = "  ".join(f"{{:<{w}}}" if k < 2 else f"{{:>{w}}}" for k, w in enumerate(widths))
-        lines = [f"HierarchicalALM report at outer iteration {self.outer_iteration} ({self.source})"]
+        lines = [f"{self.method} report at outer iteration {self.outer_iteration} ({self.source})"]
         lines += [fmt.format(*head), fmt.format(*("-" * w for w in widths))]
         lines += [fmt.format(*r) for r in rows]
         lines.append("")
@@ -215,3 +246,29 @@ class Report:
                 text = "unknown (no multiplier update yet)"
             lines.append(f"level {lv.level} (priority {lv.priority}): {text}")
         return "\n".join(lines)
+
+
+def assemble(
+    levels: Sequence[Sequence[BlockReport]],
+    given: Sequence[bool],
+    tol: float,
+    outer_iteration: int,
+    source: str,
+    method: str = "HierarchicalALM",
+) -> Report:
+    """A :class:`Report` from the blocks' reports per level, each level's status by the status rule.
+
+    Args:
+        levels: Per level, highest priority first, its blocks' reports.
+        given: Per level, whether every block of it has figures (else its status is ``"unknown"``).
+        tol: The status rule's tolerance.
+        outer_iteration, source, method: As in :class:`Report`.
+    """
+    out = []
+    for k, (blocks, known) in enumerate(zip(levels, given)):
+        if not known:
+            status: Status = "unknown"
+        else:
+            status = "infeasible" if max(b.shift_max for b in blocks) > tol else "feasible"
+        out.append(LevelReport(k, blocks[0].priority, tuple(blocks), status))
+    return Report(outer_iteration, tuple(out), tol, source, method)

@@ -13,6 +13,7 @@ level, :math:`\sum_i \gamma_i = \infty`, and between successive levels
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -22,12 +23,34 @@ __all__ = [
     "Harmonic",
     "Polynomial",
     "Schedule",
+    "ScheduleWarning",
     "check_hierarchy",
     "default_schedules",
     "evaluate",
+    "penalty_at",
 ]
 
 Schedule = Callable[[int], float]
+
+
+class ScheduleWarning(UserWarning):
+    r"""The penalty schedules contradict the conditions of the theory.
+
+    Raised as a warning (once per construction) by :class:`~lexalm.HierarchicalALM` when
+    :func:`check_hierarchy` finds that :math:`\sum_i\gamma_i` looks
+    bounded on a block or that a ratio between successive levels is not falling.
+
+    Example:
+        >>> import warnings, torch
+        >>> from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
+        >>> x = torch.zeros(1, requires_grad=True)
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     _ = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ...         ConstraintBlock("a", cones.Zero(), priority=0, penalty=15.0),
+        ...         ConstraintBlock("b", cones.Zero(), priority=1, penalty=15.0)])
+        >>> [w.category is ScheduleWarning for w in caught]
+        [True]"""
 
 
 @dataclass(frozen=True)
@@ -131,7 +154,7 @@ def default_schedules(num_levels: int) -> list[Schedule]:
     return [*high, Harmonic(5.0)]
 
 
-def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
+def penalty_at(schedule: Schedule, i: int, name: str = "?") -> float:
     """``schedule(i)`` as a float, checked positive and finite.
 
     Raises:
@@ -139,8 +162,8 @@ def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
             finite number.
 
     Example:
-        >>> from lexalm.schedules import Harmonic, evaluate
-        >>> evaluate(Harmonic(5.0), 4, "total_acc")
+        >>> from lexalm.schedules import Harmonic, penalty_at
+        >>> penalty_at(Harmonic(5.0), 4, "total_acc")
         1.0
     """
     try:
@@ -153,6 +176,12 @@ def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
             "penalties must be positive and finite"
         )
     return value
+
+
+def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
+    """Deprecated name of :func:`penalty_at`."""
+    warnings.warn("lexalm.schedules.evaluate is now penalty_at", DeprecationWarning, stacklevel=2)
+    return penalty_at(schedule, i, name)
 
 
 def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: int = 10_000) -> list[str]:
@@ -187,7 +216,7 @@ def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: i
         vals = []
         for name, sched in level:
             try:
-                v = [evaluate(sched, i, name) for i in range(horizon)]
+                v = [penalty_at(sched, i, name) for i in range(horizon)]
             except ValueError as err:
                 msgs.append(str(err))
                 return msgs

@@ -28,8 +28,8 @@ price of an :math:`O(\omega/w)` error in the shifts.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -37,11 +37,14 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
+from ._checks import finite_real, positive_finite
 from .alm import HierarchicalALM
 from .block import ConstraintBlock
-from .multipliers import MultiplierTable, Rows
-from .report import row_stats
+from .multipliers import MultiplierTable
+from .report import RowStats
+from .residuals import Rows
 from .schedules import Constant
+from .update import ChunkResult
 
 __all__ = ["StagedALM"]
 
@@ -116,13 +119,12 @@ class StagedALM(HierarchicalALM):
                     f"block {b.name!r}: StagedALM uses one constant penalty (penalty=) for every shifted constraint; "
                     "leave the block's penalty unset"
                 )
-        for name, value in (("penalty", penalty), ("distance_weight", distance_weight), ("tol", tol)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be positive and finite, got {value!r}")
-        omega = objective_weight
-        if not (isinstance(omega, (int, float)) and math.isfinite(omega) and omega >= 0):
+        constant = Constant(positive_finite(penalty, "penalty"))
+        self.distance_weight = positive_finite(distance_weight, "distance_weight")
+        self.objective_weight = finite_real(objective_weight, "objective_weight")
+        if self.objective_weight < 0:
             raise ValueError(f"objective_weight must be finite and >= 0, got {objective_weight!r}")
-        constant = Constant(float(penalty))
+        self.tol = positive_finite(tol, "tol")
         super().__init__(
             optimizer,
             [replace(b, penalty=constant) if isinstance(b, ConstraintBlock) else b for b in blocks],
@@ -134,7 +136,7 @@ class StagedALM(HierarchicalALM):
                 "StagedALM does not synchronize its stages and shift tables across processes yet; "
                 "use HierarchicalALM under torch.distributed, or process_group=None for independent runs"
             )
-        levels = len(self.levels)
+        levels = len(self._levels)
         if max_stage_iterations is None or isinstance(max_stage_iterations, int):
             caps = [max_stage_iterations] * levels
         else:
@@ -143,14 +145,11 @@ class StagedALM(HierarchicalALM):
                 raise ValueError(f"max_stage_iterations gives {len(caps)} values for {levels} levels")
         if any(c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1) for c in caps):
             raise ValueError(f"max_stage_iterations must be positive ints, got {max_stage_iterations!r}")
-        self.distance_weight = float(distance_weight)
-        self.objective_weight = float(objective_weight)
-        self.tol = float(tol)
         self._caps: list[int | None] = caps
         self._stage = 0
         self._stage_ends: list[int] = []
-        self._shifts = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # frozen shifts ŝ
-        self._estimates = {b.name: MultiplierTable(b, self._device) for b in self.blocks}  # the stage's latest
+        self._shifts = {b.name: MultiplierTable(b, self._device, "shifts") for b in self.blocks}  # frozen shifts ŝ
+        self._estimates = {b.name: MultiplierTable(b, self._device, "estimates") for b in self.blocks}  # the stage's
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -165,146 +164,107 @@ class StagedALM(HierarchicalALM):
 
     def shift(self, name: str) -> Tensor:
         """A block's frozen shift :math:`\\hat s` (zeros until its level's stage ends), in the block's shape."""
-        table = self._shifts[self._known(name)]
-        if table.values is None:
-            raise RuntimeError(f"block {name!r}: its shape is not known yet (no residual given, no shape=)")
-        return table.external().clone()
+        return self._shifts[self._known(name)].external().clone()
+
+    def to(self, device: torch.device | str) -> StagedALM:
+        super().to(device)
+        for table in (*self._shifts.values(), *self._estimates.values()):
+            table.to(self._device)
+        return self
 
     def _stage_start(self) -> int:
         """The outer iteration at which the current stage began."""
         return self._stage_ends[-1] if self._stage_ends else 0
 
-    def to(self, device: torch.device | str) -> StagedALM:
-        super().to(device)
-        for table in (*self._shifts.values(), *self._estimates.values()):
-            table.device = self._device
-            if table.values is not None:
-                table.values = table.values.to(self._device)
-        return self
-
-    # ------------------------------------------------------------------ the algorithm's pieces
+    # ------------------------------------------------------------------ the variant's hooks
     def _objective_term(self, objective: Tensor) -> Tensor:
-        return objective if self._stage == len(self.levels) else self.objective_weight * objective
+        return objective if self._stage == len(self._levels) else self.objective_weight * objective
 
     def _term(self, name: str, rows: Rows) -> Tensor:
-        level, block = self._level[name], self._blocks[name]
+        level, block = self._level_of[name], self._blocks[name]
         if level < self._stage:
-            self._shifts[name].allocate(rows.shape)
-            c = rows.c - self._shifts[name].gather(rows)
+            c = rows.values - self._shifts[name].gather(rows)
             lam = self._tables[name].gather(rows)
-            return F.penalty_term(c, lam, self._gamma[name], block.cone, block.reduction)
+            return F.penalty_term(c, lam, self._penalties.tensors[name], block.cone, block.reduction)
         if level == self._stage:
-            return F.distance_term(rows.c, self.distance_weight, block.cone, block.reduction)
-        return rows.c.new_zeros(())
+            return F.distance_term(rows.values, self.distance_weight, block.cone, block.reduction)
+        return rows.values.new_zeros(())
 
-    def _evaluate(self, name: str, rows: Rows) -> tuple[Tensor, Tensor, Any]:
-        """Multipliers of the shifted constraints above the stage, the stage's shift estimate, stats of the shift."""
-        level, block, gamma = self._level[name], self._blocks[name], self._gamma[name]
+    def _evaluate(self, name: str, rows: Rows) -> ChunkResult:
+        """Above the stage: the shifted constraints' multipliers, and what they still miss (the gap). The stage's
+        level: its shift estimate and how far it moved since the last outer update (the gap). Below: nothing."""
+        level, block, gamma = self._level_of[name], self._blocks[name], self._penalties.tensors[name]
         lam = self._tables[name].gather(rows)
         with torch.no_grad():
-            c = rows.c.detach()
+            c = rows.values.detach()
             violation = block.cone.displacement(c)
             if level < self._stage:
-                self._shifts[name].allocate(rows.shape)
                 s = self._shifts[name].gather(rows)
                 new = F.multiplier_update(c - s, lam, gamma, block.cone)
                 left = F.shift_estimate(c - s, lam, gamma, block.cone)  # what the shifted constraint still misses
-                return new, row_stats(violation, s + left), _max_abs(left)
+                return ChunkResult(rows.index, new, RowStats.of(violation, s + left), gap=_max_abs(left))
             if level == self._stage:
-                table = self._estimates[name]
-                table.allocate(rows.shape)
-                estimated = self._i > self._stage_start()  # an earlier outer update of this stage left one
-                change = _max_abs(violation - table.gather(rows)) if estimated else math.inf
-                return lam, row_stats(violation, violation), _Estimate(violation, change)
-            return lam, row_stats(violation, violation), None
+                estimated = self.outer_iteration > self._stage_start()  # an earlier outer update of this stage left one
+                change = _max_abs(violation - self._estimates[name].gather(rows)) if estimated else math.inf
+                return ChunkResult(rows.index, lam, RowStats.of(violation, violation), estimate=violation, gap=change)
+            return ChunkResult(rows.index, lam, RowStats.of(violation, violation))
 
-    def _on_commit(self, extras: dict[str, list[tuple[Tensor | None, Any]]]) -> None:
-        worst = 0.0
-        for name, chunks in extras.items():
-            for index, extra in chunks:
-                if isinstance(extra, _Estimate):
+    def _advance(self, results: Mapping[str, list[ChunkResult]]) -> None:
+        """Keep the stage's estimates; end the stage when every gap is within ``tol`` or its cap is reached."""
+        for name, chunks in results.items():
+            for chunk in chunks:
+                if chunk.estimate is not None:
                     table = self._estimates[name]
-                    if index is None:
-                        table.values = extra.values.clone()
-                    else:
-                        table.values.index_copy_(0, index, extra.values)  # type: ignore[union-attr]
-                    worst = max(worst, extra.change)
-                elif extra is not None:  # what a shifted constraint above the stage still misses
-                    worst = max(worst, extra)
-        if self._stage == len(self.levels):
+                    table.allocate(self._tables[name].shape)  # type: ignore[arg-type]
+                    table.write(chunk.index, chunk.estimate)
+        if self._stage == len(self._levels):
             return
+        worst = max((c.gap for chunks in results.values() for c in chunks if c.gap is not None), default=0.0)
         cap = self._caps[self._stage]
-        ran = self._i + 1 - self._stage_start()
+        ran = self.outer_iteration - self._stage_start()
         if worst <= self.tol or (cap is not None and ran >= cap):
-            for name in self.levels[self._stage]:
-                estimate = self._estimates[name].values
-                assert estimate is not None
-                self._shifts[name].allocate(self._estimates[name].shape)  # type: ignore[arg-type]
-                self._shifts[name].values = estimate.clone()
-                self._estimates[name].values = None
+            for name in self._levels[self._stage]:
+                estimate = self._estimates[name]
+                self._shifts[name].allocate(estimate.shape)  # type: ignore[arg-type]
+                self._shifts[name].write(None, estimate.external().clone())
+                estimate.clear()
             self._stage += 1
-            self._stage_ends.append(self._i + 1)
+            self._stage_ends.append(self.outer_iteration)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         """:meth:`HierarchicalALM.state_dict` plus the stage, its history and the shift tables."""
         state = super().state_dict()
-
-        def dump(tables: dict[str, MultiplierTable]) -> dict[str, Tensor | None]:
-            return {n: None if t.values is None else t.external().clone() for n, t in tables.items()}
-
         state["stages"] = {
             "stage": self._stage,
             "stage_ends": list(self._stage_ends),
-            "shifts": dump(self._shifts),
-            "estimates": dump(self._estimates),
+            "shifts": {n: t.dump() for n, t in self._shifts.items()},
+            "estimates": {n: t.dump() for n, t in self._estimates.items()},
         }
         return state
 
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
         """Restore a :meth:`state_dict`; the stage part is checked before anything is written."""
-        stages = state_dict.get("stages") if isinstance(state_dict, dict) else None
+        stages = state_dict.get("stages") if isinstance(state_dict, Mapping) else None
         keys = {"stage", "stage_ends", "shifts", "estimates"}
-        if not isinstance(stages, dict) or not keys <= set(stages):
+        if not isinstance(stages, Mapping) or not keys <= set(stages):
             raise ValueError("not a StagedALM state dict (no complete 'stages' entry)")
         stage = stages["stage"]
-        if isinstance(stage, bool) or not isinstance(stage, int) or not 0 <= stage <= len(self.levels):
-            raise ValueError(f"state dict stage must be an int in [0, {len(self.levels)}], got {stage!r}")
+        if isinstance(stage, bool) or not isinstance(stage, int) or not 0 <= stage <= len(self._levels):
+            raise ValueError(f"state dict stage must be an int in [0, {len(self._levels)}], got {stage!r}")
         if len(stages["stage_ends"]) != stage:
             raise ValueError(f"state dict has {len(stages['stage_ends'])} stage ends for stage {stage}")
-        loaded = {}
+        checked = {}
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             saved = dict(stages[key])
             if set(saved) != set(tables):
                 raise ValueError(f"state dict {key} are for blocks {sorted(saved)}, this StagedALM's: {sorted(tables)}")
-            loaded[key] = {n: _checked(tables[n], v, key) for n, v in saved.items()}
+            checked[key] = {n: tables[n].check(v) for n, v in saved.items()}
         super().load_state_dict(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
-            for n, values in loaded[key].items():
-                tables[n].values = values
-                if values is not None:
-                    tables[n].shape = self._tables[n].shape
+            for n, value in checked[key].items():
+                tables[n].load(value)
         self._stage, self._stage_ends = stage, [int(e) for e in stages["stage_ends"]]
-
-
-@dataclass
-class _Estimate:
-    """The stage's shift estimate on some rows, and how far it moved since the last outer update (max abs)."""
-
-    values: Tensor
-    change: float
-
-
-def _checked(table: MultiplierTable, value: Tensor | None, key: str) -> Tensor | None:
-    if value is None:
-        return None
-    where = f"block {table.block.name!r}"
-    if not isinstance(value, Tensor) or not bool(torch.isfinite(value).all()):
-        raise ValueError(f"{where}: saved {key} must be a finite tensor")
-    if table.shape is not None and tuple(value.shape) != table.shape:
-        raise ValueError(f"{where}: saved {key} have shape {tuple(value.shape)}, the block has {table.shape}")
-    internal = table.internal_shape(tuple(value.shape))
-    return value.to(device=table.device, dtype=table.block.dtype).reshape(internal).clone()
 
 
 def _max_abs(t: Tensor) -> float:

@@ -22,6 +22,8 @@ from collections.abc import Iterable
 import torch
 from torch import Tensor
 
+from ._checks import nonnegative_int, positive_finite
+
 __all__ = ["InnerStop", "grad_sq_norm", "inner_tolerance"]
 
 
@@ -33,8 +35,10 @@ def inner_tolerance(i: int, scale: float = 1.0) -> float:
         >>> round(inner_tolerance(0), 4), round(inner_tolerance(9), 6)
         (2.0814, 0.001739)
     """
-    if isinstance(i, bool) or not isinstance(i, int) or i < 0:
-        raise ValueError(f"outer iteration must be a non-negative int, got {i!r}")
+    try:
+        i = nonnegative_int(i, "the outer iteration")
+    except TypeError as err:
+        raise ValueError(str(err)) from None
     return scale / ((i + 1) * math.log(i + 2)) ** 2
 
 
@@ -83,10 +87,8 @@ class InnerStop:
 
     def __init__(self, params: Iterable[Tensor], strong_convexity: float = 1.0, scale: float = 1.0) -> None:
         self.params = list(params)
-        for name, value in (("strong_convexity", strong_convexity), ("scale", scale)):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be positive and finite, got {value!r}")
-        self.mu, self.scale = float(strong_convexity), float(scale)
+        self.mu = positive_finite(strong_convexity, "strong_convexity")
+        self.scale = positive_finite(scale, "scale")
 
     def __call__(self, i: int) -> bool:
         return bool(grad_sq_norm(self.params) <= 2 * self.mu * inner_tolerance(i, self.scale))

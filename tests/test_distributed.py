@@ -63,11 +63,11 @@ def test_process_group_choice_and_stagedalm_refusal():
     import torch.distributed as dist
 
     from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones
-    from lexalm.distributed import resolve
+    from lexalm.distributed import sync_for
 
-    assert resolve(None) is None and resolve("auto") is None  # no group initialized in this process
+    assert sync_for(None) is None and sync_for("auto") is None  # no group initialized in this process
     with pytest.raises(ValueError, match="process_group must be"):
-        resolve("everyone")
+        sync_for("everyone")
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{free_port()}", rank=0, world_size=1,
                             timeout=datetime.timedelta(seconds=30))  # fmt: skip
     try:

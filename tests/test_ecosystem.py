@@ -19,7 +19,7 @@ def test_functional_core_compiles_fullgraph(cone):
     c, lam, gamma = torch.randn(8, 4), torch.randn(8, 4).abs(), torch.tensor(3.0)
     if isinstance(cone, cones.Cone):
         lam = -cone.project_polar(lam)  # a valid multiplier, in -K°
-    for fn in (F.penalty_term, F.multiplier_update, F.shift_estimate, F.displacement):
+    for fn in (F.penalty_term, F.multiplier_update, F.shift_estimate, F.penalized_displacement):
         compiled = torch.compile(fn, fullgraph=True, backend="aot_eager")
         assert torch.allclose(compiled(c, lam, gamma, cone), fn(c, lam, gamma, cone), atol=1e-6)
     compiled = torch.compile(F.distance_term, fullgraph=True, backend="aot_eager")

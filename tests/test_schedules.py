@@ -32,11 +32,11 @@ def test_defaults_follow_the_paper_and_generalize():
     assert S.check_hierarchy([[("a", s)] for s in sch]) == []
 
 
-def test_evaluate_rejects_bad_values():
+def test_penalty_at_rejects_bad_values():
     with pytest.raises(ValueError, match=r"block 'x'.*-1.*i=3"):
-        S.evaluate(lambda i: -1.0, 3, "x")
+        S.penalty_at(lambda i: -1.0, 3, "x")
     with pytest.raises(ValueError, match="positive and finite"):
-        S.evaluate(lambda i: float("nan"), 0, "x")
+        S.penalty_at(lambda i: float("nan"), 0, "x")
 
 
 def test_check_hierarchy_flags_what_theory_forbids():
@@ -48,3 +48,22 @@ def test_check_hierarchy_flags_what_theory_forbids():
     assert any("not falling" in m for m in equal)
     slow = S.check_hierarchy([[("a", lambda i: 15 * math.log(i + 2))], [("b", S.Constant(5))]])
     assert slow == []
+
+
+def test_renamed_functions_keep_their_old_names_with_a_warning():
+    """schedules.evaluate, functional.displacement and distributed.resolve were renamed (penalty_at,
+    penalized_displacement, sync_for); the old names still work and say so."""
+    import torch
+
+    from lexalm import cones
+    from lexalm import distributed as D
+    from lexalm import functional as F
+
+    with pytest.warns(DeprecationWarning, match="penalty_at"):
+        assert S.evaluate(S.Harmonic(5.0), 4, "a") == S.penalty_at(S.Harmonic(5.0), 4, "a") == 1.0
+    c, lam = torch.tensor([1.0]), torch.tensor([-2.0])
+    with pytest.warns(DeprecationWarning, match="penalized_displacement"):
+        old = F.displacement(c, lam, 2.0, cones.Nonpositive())
+    assert torch.equal(old, F.penalized_displacement(c, lam, 2.0, cones.Nonpositive()))
+    with pytest.warns(DeprecationWarning, match="sync_for"):
+        assert D.resolve(None) is None

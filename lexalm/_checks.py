@@ -1,0 +1,59 @@
+"""Argument checks shared by the package: one place for "a positive finite number", "a non-negative int"."""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+from torch import Tensor
+
+__all__ = ["finite_real", "nonnegative_int", "positive_finite", "positive_int"]
+
+
+def finite_real(value: object, what: str) -> float:
+    """``value`` as a float if it is a real number (not a bool or a string) and finite.
+
+    A 0-d (or one-element) real tensor counts as a number.
+
+    Raises:
+        TypeError: ``value`` is not a real number.
+        ValueError: it is NaN or infinite.
+    """
+    tensor = isinstance(value, Tensor) and value.numel() == 1 and value.dtype.is_floating_point
+    if tensor or (isinstance(value, numbers.Real) and not isinstance(value, bool)):
+        number = float(value)  # type: ignore[arg-type]
+    else:
+        raise TypeError(f"{what} must be a real number, got {type(value).__name__} {value!r}")
+    if not math.isfinite(number):
+        raise ValueError(f"{what} must be finite, got {number!r}")
+    return number
+
+
+def positive_finite(value: object, what: str) -> float:
+    """``value`` as a float, checked real, finite and > 0."""
+    number = finite_real(value, what)
+    if not number > 0:
+        raise ValueError(f"{what} must be positive, got {number!r}")
+    return number
+
+
+def _int(value: object, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{what} must be an int, got {type(value).__name__} {value!r}")
+    return int(value)
+
+
+def nonnegative_int(value: object, what: str) -> int:
+    """``value`` as an int, checked integral (not a bool) and >= 0."""
+    number = _int(value, what)
+    if number < 0:
+        raise ValueError(f"{what} must be a non-negative int, got {number}")
+    return number
+
+
+def positive_int(value: object, what: str) -> int:
+    """``value`` as an int, checked integral (not a bool) and >= 1."""
+    number = _int(value, what)
+    if number < 1:
+        raise ValueError(f"{what} must be a positive int, got {number}")
+    return number

@@ -1,0 +1,51 @@
+"""The outer loop's state: a named record replaced whole at every commit, and the penalties it implies."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from .block import ConstraintBlock
+from .report import RowStats
+
+__all__ = ["OuterState", "Penalties"]
+
+
+@dataclass(frozen=True)
+class OuterState:
+    """Where the outer loop stands (besides the multiplier tables, which their own objects hold).
+
+    Attributes:
+        iteration: The outer counter ``i``: how many outer updates were committed.
+        figures: Per block, the report figures of the rows given at the last update.
+    """
+
+    iteration: int = 0
+    figures: Mapping[str, RowStats] = field(default_factory=dict)
+
+    def to(self, device: torch.device | str) -> OuterState:
+        return OuterState(self.iteration, {n: s.to(device) for n, s in self.figures.items()})
+
+
+class Penalties:
+    """Every block's penalty :math:`\\gamma_i` at the current outer iteration.
+
+    Held twice: as floats (for reports, checks, messages) and as 0-d tensors on the
+    tables' device, filled in place, so that a compiled training step sees the same
+    tensors in every outer iteration and never recompiles.
+    """
+
+    def __init__(self, blocks: Mapping[str, ConstraintBlock], device: torch.device) -> None:
+        self.values: dict[str, float] = {}
+        self.tensors: dict[str, Tensor] = {n: torch.zeros((), dtype=b.dtype, device=device) for n, b in blocks.items()}
+
+    def set(self, values: Mapping[str, float]) -> None:
+        self.values = dict(values)
+        for name, value in values.items():
+            self.tensors[name].fill_(value)
+
+    def to(self, device: torch.device | str) -> None:
+        self.tensors = {n: t.to(device) for n, t in self.tensors.items()}

@@ -1,0 +1,148 @@
+"""A chunked outer update: chunks of residuals are checked and evaluated as they come, then committed at once.
+
+:class:`OuterUpdate` only stages: it checks each chunk (values, rows given twice)
+and keeps what the ALM computes from it (a :class:`ChunkResult`); it writes no
+state of the ALM. :meth:`OuterUpdate.commit` hands the whole :class:`Staged`
+update to the ALM, whose commit is the one place where multipliers are written.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from .block import ConstraintBlock
+from .report import RowStats
+from .residuals import Residual, Rows, check_values, table_shape
+
+__all__ = ["ChunkResult", "OuterUpdate", "Staged"]
+
+
+@dataclass(frozen=True)
+class ChunkResult:
+    """What the ALM computes from one chunk of one block at an outer update (nothing is written yet).
+
+    Attributes:
+        index: The chunk's rows (``None``: every row).
+        multipliers: Their new multipliers.
+        stats: Their report figures.
+        estimate: What a variant keeps of the rows besides (:class:`~lexalm.StagedALM`: the stage's shift
+            estimate), or ``None``.
+        gap: A variant's per-chunk convergence figure (:class:`~lexalm.StagedALM`: how far the chunk's shifted
+            constraints or shift estimate are from settled; max over rows), or ``None``.
+    """
+
+    index: Tensor | None
+    multipliers: Tensor
+    stats: RowStats
+    estimate: Tensor | None = None
+    gap: float | None = None
+
+
+@dataclass
+class Staged:
+    """A complete outer update, ready to commit: per block, its chunks in the order given.
+
+    Attributes:
+        shapes: Each block's full residual shape.
+        results: Each block's evaluated chunks.
+        pending: Under ``torch.distributed``, each block's dense residual, to be averaged over the ranks and
+            evaluated at commit (``results`` has none for that block yet).
+    """
+
+    shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    results: dict[str, list[ChunkResult]] = field(default_factory=dict)
+    pending: dict[str, Rows] = field(default_factory=dict)
+
+    def names(self) -> set[str]:
+        return set(self.results) | set(self.pending)
+
+
+class OuterUpdate:
+    """A staged outer update, committed as one outer iteration (see :meth:`HierarchicalALM.outer_update`).
+
+    Example:
+        >>> import torch
+        >>> from lexalm import ConstraintBlock, HierarchicalALM, cones
+        >>> x = torch.zeros(1, requires_grad=True)
+        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ...     ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")])
+        >>> with alm.outer_update() as update:
+        ...     update.add({"r": (torch.tensor([1.0, 2.0]), torch.tensor([0, 1]))})
+        ...     update.add({"r": (torch.tensor([3.0, -1.0]), torch.tensor([2, 3]))})
+        >>> alm.outer_iteration, alm.multipliers("r").tolist()
+        (1, [-1.0, -2.0, -3.0, -0.0])
+    """
+
+    def __init__(
+        self,
+        blocks: Mapping[str, ConstraintBlock],
+        parse: Callable[[Mapping[str, Residual]], dict[str, Rows]],
+        evaluate: Callable[[str, Rows], ChunkResult],
+        commit: Callable[[Staged], None],
+        defer_dense: bool = False,
+    ) -> None:
+        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation and commit."""
+        self._blocks = blocks
+        self._parse, self._evaluate, self._commit = parse, evaluate, commit
+        self._defer_dense = defer_dense  # dense residuals wait for their average over the ranks
+        self._open = True
+        self._staged = Staged()
+        self._seen: dict[str, Tensor] = {}  # rows given so far, built from a block's second chunk on
+
+    def add(self, residuals: Mapping[str, Residual]) -> None:
+        """Validate and stage one chunk: residuals of some blocks, some rows each."""
+        if not self._open:
+            raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
+        staged, blocks = self._staged, self._blocks
+        parsed = self._parse(residuals)
+        masks: dict[str, Tensor] = {}
+        for name, rows in parsed.items():
+            if name in staged.shapes and rows.shape != staged.shapes[name]:
+                earlier = staged.shapes[name]
+                raise ValueError(f"block {name!r}: shape {rows.shape} differs from an earlier chunk's {earlier}")
+            check_values(blocks[name], rows)
+            if name in staged.names():  # a later chunk of this block: its rows must be new
+                mask = self._seen.get(name)
+                if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask
+                    n = table_shape(blocks[name], rows.shape)[0]
+                    mask = torch.zeros(n, dtype=torch.bool, device=rows.values.device)
+                    for earlier in self._given(name):
+                        mask[slice(None) if earlier is None else earlier] = True
+                hit = mask if rows.index is None else mask[rows.index]
+                if bool(hit.any()):
+                    first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
+                    raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
+                masks[name] = mask
+        for name, rows in parsed.items():  # all checked: evaluate and stage
+            if self._defer_dense and rows.index is None:
+                staged.pending[name] = rows.with_values(rows.values.detach().clone())
+            else:
+                staged.results.setdefault(name, []).append(self._evaluate(name, rows))
+            staged.shapes[name] = rows.shape
+            if name in masks:
+                masks[name][slice(None) if rows.index is None else rows.index] = True
+                self._seen[name] = masks[name]
+
+    def _given(self, name: str) -> list[Tensor | None]:
+        """The indices of the chunks staged for ``name`` (``None`` for a dense one)."""
+        given: list[Tensor | None] = [r.index for r in self._staged.results.get(name, [])]
+        return given + ([None] if name in self._staged.pending else [])
+
+    def commit(self) -> None:
+        """Commit every staged chunk as one outer iteration (see :meth:`HierarchicalALM.outer_update`)."""
+        if not self._open:
+            raise RuntimeError("this outer update is closed")
+        self._open = False
+        self._commit(self._staged)
+
+    def __enter__(self) -> OuterUpdate:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            self.commit()
+        self._open = False
