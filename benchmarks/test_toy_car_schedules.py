@@ -10,10 +10,10 @@ import torch
 from examples.toy_car.config import preset
 from examples.toy_car.dataset import generate
 from examples.toy_car.evaluate import metrics, rollout
-from examples.toy_car.train import HIERARCHICAL_SCHEDULES, Data, train
+from examples.toy_car.train import SCHEDULES, Data, train
 
 
-@pytest.mark.parametrize("schedule", list(HIERARCHICAL_SCHEDULES))
+@pytest.mark.parametrize("schedule", SCHEDULES)
 def test_toy_car_schedule(benchmark, schedule):
     base = preset("tiny" if benchmark.disabled else "quick")
     cfg = dataclasses.replace(base, train=dataclasses.replace(base.train, schedule=schedule))

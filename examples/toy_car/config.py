@@ -10,6 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal, get_args, get_type_hints
+
+# the choices of TrainConfig's string fields (checked when a config is made)
+PedSampling = Literal["in_batch", "stratified"]
+Schedule = Literal["paper", "polynomial", "polynomial2", "geometric", "staged"]  # see train.HIERARCHICAL_SCHEDULES
+FlatNormalization = Literal["per_row", "per_block"]
 
 
 @dataclass(frozen=True)
@@ -70,10 +76,16 @@ class TrainConfig:
     weight_decay: float = 1e-7  # paper
     ped_batch: int = 256  # visible-pedestrian rows drawn per step for block B (stratified), see README
     # B's rows per step: "in_batch" (the visible rows of the uniform batch) or "stratified" (ped_batch of their own)
-    ped_sampling: str = "in_batch"
+    ped_sampling: PedSampling = "in_batch"
     inner_lr_final: float = 0.1  # lr factor at the end of each inner loop (cosine from 1); see README
-    schedule: str = "paper"  # hierarchical penalties (B | A): see train.HIERARCHICAL_SCHEDULES
-    flat_normalization: str = "per_row"  # "per_row": A and B rows weigh the same (paper: "treated equally")
+    schedule: Schedule = "paper"  # hierarchical penalties (B | A): see train.HIERARCHICAL_SCHEDULES
+    flat_normalization: FlatNormalization = "per_row"  # "per_row": A and B rows weigh the same ("treated equally")
+
+    def __post_init__(self) -> None:
+        for name, kind in get_type_hints(TrainConfig).items():
+            choices = get_args(kind)
+            if choices and isinstance(choices[0], str) and getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {list(choices)}, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)

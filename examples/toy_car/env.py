@@ -211,13 +211,7 @@ class ToyCarEnv(EnvBase):
         zero = torch.zeros((*B, 1), dtype=torch.int64, device=dev)
         out = {**self._observe(state, event, no, zero, no), "step_count": zero, "done": no, "terminated": no,
                "truncated": no}  # fmt: skip
-        new = TensorDict(out, batch_size=B, device=dev)
-        if tensordict is not None and "_reset" in tensordict:
-            mask = tensordict.get("_reset").reshape(*B, 1)
-            old = tensordict.select(*new.keys(), strict=False)
-            if set(old.keys()) == set(new.keys()):
-                new = new.apply(lambda n, o: torch.where(mask.expand_as(n), n, o), old)
-        return new
+        return TensorDict(out, batch_size=B, device=dev)  # EnvBase.reset keeps the rows that a "_reset" mask leaves
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.cfg

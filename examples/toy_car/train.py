@@ -5,14 +5,14 @@ A's rows, and (``ped_sampling="in_batch"``, the default) block B's rows are
 its visible-pedestrian rows, so the two blocks' opposing pulls act on the same
 samples. ``ped_sampling="stratified"`` draws B's rows as a batch of their own
 (``ped_batch`` rows) instead; the README compares the two. The learning rate
-follows a cosine from ``lr`` to ``lr * inner_lr_final`` within every inner loop,
-so that each inner solve ends with small steps. After each inner loop every
-multiplier is updated on the full dataset, in chunks, as one outer iteration.
+follows a cosine from ``lr`` to ``lr * inner_lr_final`` within every inner loop
+(a ``CosineAnnealingWarmRestarts`` on the ALM), so that each inner solve ends
+with small steps. After each inner loop every multiplier is updated on the full
+dataset, in chunks, as one outer iteration.
 """
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,19 +32,19 @@ from .env import OBS_DIM
 
 METHODS = ("hierarchical", "acc_only", "flat")
 
-# The hierarchical method's penalties (B high, A low) by name; "paper" is the appendix's.
+# The hierarchical method's penalties (B high, A low) by TrainConfig.schedule; "paper" is the appendix's.
 HIERARCHICAL_SCHEDULES = {
     "paper": (schedules.Constant(15.0), schedules.Harmonic(5.0)),
     "polynomial": (schedules.Polynomial(15.0, 1), schedules.Harmonic(5.0)),
     "polynomial2": (schedules.Polynomial(15.0, 2), schedules.Constant(5.0)),
     "geometric": (schedules.Geometric(15.0, 1.5, cap=1e4), schedules.Constant(5.0)),
-    "staged": (None, None),  # lexalm.StagedALM with STAGED below
 }
-# StagedALM for the toy car: B's penalty as the paper's, A's squared distance weighed as A's first penalty, the
-# behaviour-cloning loss kept in the stages (a network with the objective off would forget its task), and
-# stages ended by count, since Adam's inner solves never settle to a tolerance: 2 outer iterations for B's shift,
-# 5 for A's, the rest of the budget on the shifted problem.
+# schedule="staged": lexalm.StagedALM with these arguments. B's penalty as the paper's, A's squared distance weighed
+# as A's first penalty, the behaviour-cloning loss kept in the stages (a network with the objective off would forget
+# its task), and stages ended by count, since Adam's inner solves never settle to a tolerance: 2 outer iterations
+# for B's shift, 5 for A's, the rest of the budget on the shifted problem.
 STAGED = {"penalty": 15.0, "distance_weight": 5.0, "objective_weight": 1.0, "max_stage_iterations": [2, 5]}
+SCHEDULES = (*HIERARCHICAL_SCHEDULES, "staged")  # every value of TrainConfig.schedule
 
 
 def mlp(hidden: tuple[int, ...]) -> nn.Sequential:
@@ -101,12 +101,14 @@ class Data:
 
 
 def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
+    """The constraint blocks of ``method`` (for ``schedule="staged"``, without penalties: StagedALM sets its own)."""
     n_a, n_b = data.n, data.ped_rows.numel()
     harmonic = schedules.Harmonic(5.0)
     if method == "hierarchical":
-        if cfg.train.schedule not in HIERARCHICAL_SCHEDULES:
-            raise ValueError(f"schedule must be one of {sorted(HIERARCHICAL_SCHEDULES)}, got {cfg.train.schedule!r}")
-        gamma_b, gamma_a = HIERARCHICAL_SCHEDULES[cfg.train.schedule]
+        schedule = cfg.train.schedule
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {sorted(SCHEDULES)}, got {schedule!r}")
+        gamma_b, gamma_a = HIERARCHICAL_SCHEDULES[schedule] if schedule != "staged" else (None, None)
         return [
             ConstraintBlock("pedestrian", cones.Nonpositive(), priority=0, penalty=gamma_b, shape=(n_b,)),
             ConstraintBlock("total_acc", cones.Nonpositive(), priority=1, penalty=gamma_a, shape=(n_a,)),
@@ -123,6 +125,14 @@ def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
             ConstraintBlock("total_acc", cones.Nonpositive(), priority=0, penalty=15.0, shape=(n_a,)),
         ]
     raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+
+
+def make_alm(method: str, data: Data, cfg: Config, optimizer: torch.optim.Optimizer) -> HierarchicalALM:
+    """The ALM of ``method`` around ``optimizer``: a HierarchicalALM, or a StagedALM for ``schedule="staged"``."""
+    blocks = make_blocks(method, data, cfg)
+    if method == "hierarchical" and cfg.train.schedule == "staged":
+        return StagedALM(optimizer, blocks, **STAGED)
+    return HierarchicalALM(optimizer, blocks, check_schedules=method != "flat")
 
 
 def a_residual(pred: torch.Tensor, batch: TensorDict, cfg: Config) -> torch.Tensor:
@@ -180,6 +190,87 @@ def atomic_save(obj: object, path: Path) -> None:
     os.replace(tmp, path)
 
 
+@dataclass
+class Run:
+    """One method's training: what it updates, and the report of every outer iteration so far."""
+
+    policy: Policy
+    model: nn.Module  # the policy's network as the steps call it (DDP under torch.distributed)
+    alm: HierarchicalALM
+    lr_schedule: torch.optim.lr_scheduler.LRScheduler
+    history: list[dict]
+
+    def checkpoint(self) -> dict:
+        return {"policy": self.policy.state_dict(), "alm": self.alm.state_dict(), "rng": torch.get_rng_state(),
+                "lr_schedule": self.lr_schedule.state_dict(), "history": self.history}  # fmt: skip
+
+    def restore(self, state: dict) -> None:
+        self.policy.load_state_dict(state["policy"])
+        self.alm.load_state_dict(state["alm"])
+        self.lr_schedule.load_state_dict(state["lr_schedule"])
+        torch.set_rng_state(state["rng"].cpu())
+        self.history = [dict(h) for h in state["history"]]
+
+
+def start(method: str, data: Data, cfg: Config, seed: int, world: int) -> Run:
+    """The initial policy (the same for every method and rank), its optimizer, ALM and learning-rate schedule.
+
+    Within every inner loop the learning rate follows a cosine from ``lr`` to ``lr * inner_lr_final``
+    (``CosineAnnealingWarmRestarts`` with one restart per outer iteration): each inner solve ends with small steps.
+    """
+    tc = cfg.train
+    torch.manual_seed(seed)
+    act = data.td.get("action")
+    policy = Policy(tc.hidden, act.mean(0), act.std(0)).to(act.device)
+    # under torchrun: DDP averages the gradients, lexalm keeps the multipliers identical (lexalm.distributed)
+    model = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
+    opt = torch.optim.Adam(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    alm = make_alm(method, data, cfg, opt)
+    lr_schedule = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
+        alm, T_0=tc.inner, eta_min=tc.lr * tc.inner_lr_final
+    )
+    return Run(policy, model, alm, lr_schedule, [])
+
+
+class Batches:
+    """Each inner step's rows: a uniform minibatch of ``batch`` rows (the BC loss and block A), and block B's rows:
+    the minibatch's visible-pedestrian rows (``ped_sampling="in_batch"``) or a batch of ``ped_batch`` of them."""
+
+    def __init__(self, data: Data, cfg: Config, shard: Shard, with_b: bool) -> None:
+        tc, device = cfg.train, data.td.device
+        self.cfg, self.shard, self.with_b = cfg, shard, with_b
+        self.stratified = with_b and tc.ped_sampling == "stratified"
+        if shard.world > 1 and (self.stratified or tc.batch % shard.world):
+            raise ValueError(
+                f"under torch.distributed use ped_sampling='in_batch' and a batch divisible by {shard.world}"
+            )
+        # in-memory copies of what a step reads: indexing memmaps of every key costs more than the step
+        train_td = data.td[shard.rows].select("observation", "state", "action", "d_ped").clone()
+        self.uniform = replay_buffer(train_td, tc.batch // shard.world, device)  # each rank samples its own shard
+        if self.stratified:
+            self.ped = replay_buffer(data.td[data.ped_rows].select(*train_td.keys()).clone(), tc.ped_batch, device)
+        self.b_row_of = torch.full((data.n,), -1, dtype=torch.long, device=device)
+        self.b_row_of[data.ped_rows] = torch.arange(data.ped_rows.numel(), device=device)
+
+    def step_loss(self, run: Run) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step's behaviour-cloning loss and Lagrangian."""
+        cfg, policy = self.cfg, run.policy
+        batch = self.uniform.sample()
+        index = self.shard.rows[batch.get("index").to(self.shard.rows.device)]  # dataset rows
+        pred_std = run.model(batch.get("observation"), standardized=True)
+        pred = policy.unscale(pred_std)
+        bc = policy.bc_loss(pred_std, batch.get("action"))
+        given = {"total_acc": (a_residual(pred, batch, cfg), index)}
+        if self.with_b and not self.stratified:
+            b_index = self.b_row_of[index]
+            vis = b_index >= 0
+            given["pedestrian"] = (b_residual(pred[vis], batch[vis], cfg), b_index[vis])
+        elif self.with_b:
+            pb = self.ped.sample()
+            given["pedestrian"] = (b_residual(policy(pb.get("observation")), pb, cfg), pb.get("index").to(index.device))
+        return bc, run.alm.lagrangian(bc, given)
+
+
 def train(
     method: str,
     data: Data,
@@ -193,73 +284,29 @@ def train(
     tc = cfg.train
     world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
     rank = dist.get_rank() if world > 1 else 0
-    torch.manual_seed(seed)  # the same initial network for every method (and every rank)
-    act = data.td.get("action")
-    device = act.device
-    policy = Policy(tc.hidden, act.mean(0), act.std(0)).to(device)
-    # under torchrun: DDP averages the gradients, lexalm keeps the multipliers identical (lexalm.distributed)
-    model = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
-    opt = torch.optim.Adam(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    blocks = make_blocks(method, data, cfg)
-    if method == "hierarchical" and tc.schedule == "staged":
-        alm: HierarchicalALM = StagedALM(opt, blocks, **STAGED)
-    else:
-        alm = HierarchicalALM(opt, blocks, check_schedules=method != "flat")
-    with_b = any(b.name == "pedestrian" for b in alm.blocks)
-    if tc.ped_sampling not in ("in_batch", "stratified"):
-        raise ValueError(f"ped_sampling must be 'in_batch' or 'stratified', got {tc.ped_sampling!r}")
-    stratified = with_b and tc.ped_sampling == "stratified"
-    if world > 1 and (stratified or tc.batch % world):
-        raise ValueError(f"under torch.distributed use ped_sampling='in_batch' and a batch divisible by {world}")
-    shard = Shard.of(data, rank, world)  # rows rank::world; each rank samples batch / world of its own
-    # in-memory copies of what a step reads: indexing memmaps of every key costs more than the step
-    train_td = data.td[shard.rows].select("observation", "state", "action", "d_ped").clone()
-    uniform = replay_buffer(train_td, tc.batch // world, device)
-    ped_td = data.td[data.ped_rows].select(*train_td.keys()).clone() if stratified else None
-    ped = replay_buffer(ped_td, tc.ped_batch, device) if ped_td is not None else None
-    b_row_of = torch.full((data.n,), -1, dtype=torch.long, device=device)
-    b_row_of[data.ped_rows] = torch.arange(data.ped_rows.numel(), device=device)
-    history: list[dict] = []
+    run = start(method, data, cfg, seed, world)
+    alm = run.alm
+    shard = Shard.of(data, rank, world)  # rows rank::world
+    batches = Batches(data, cfg, shard, with_b=any(b.name == "pedestrian" for b in alm.blocks))
     if resume and ckpt is not None and ckpt.exists():
-        state = torch.load(ckpt, weights_only=True, map_location=device)
-        policy.load_state_dict(state["policy"])
-        alm.load_state_dict(state["alm"])
-        torch.set_rng_state(state["rng"].cpu())
-        history = [dict(h) for h in state["history"]]
+        run.restore(torch.load(ckpt, weights_only=True, map_location=data.td.device))
     bar = tqdm(total=tc.outer * tc.inner, initial=alm.outer_iteration * tc.inner, desc=method,
                disable=not progress or rank > 0, dynamic_ncols=True)  # fmt: skip
     while alm.outer_iteration < tc.outer:
-        for k in range(tc.inner):
-            # cosine from lr to lr * inner_lr_final over each inner loop: the inner solve's error shrinks
-            factor = tc.inner_lr_final + (1 - tc.inner_lr_final) * 0.5 * (1 + math.cos(math.pi * k / tc.inner))
-            for group in alm.param_groups:
-                group["lr"] = tc.lr * factor
-            batch = uniform.sample()
-            index = shard.rows[batch.get("index").to(device)]  # dataset rows
-            pred_std = model(batch.get("observation"), standardized=True)
-            pred = policy.unscale(pred_std)
-            bc = policy.bc_loss(pred_std, batch.get("action"))
-            given = {"total_acc": (a_residual(pred, batch, cfg), index)}
-            if with_b and tc.ped_sampling == "in_batch":
-                b_index = b_row_of[index]
-                vis = b_index >= 0
-                given["pedestrian"] = (b_residual(policy.unscale(pred_std[vis]), batch[vis], cfg), b_index[vis])
-            elif with_b:
-                pb = ped.sample()
-                given["pedestrian"] = (b_residual(policy(pb.get("observation")), pb, cfg), pb.get("index").to(device))
-            lagrangian = alm.lagrangian(bc, given)
+        for _ in range(tc.inner):
+            bc, lagrangian = batches.step_loss(run)
             alm.zero_grad()
             lagrangian.backward()
             alm.step()
+            run.lr_schedule.step()
             bar.update()
-        outer_update(alm, policy, data, cfg, shard=shard)
+        outer_update(alm, run.policy, data, cfg, shard=shard)
         rep = alm.report().to_dict()
         rep["bc_mse_train"] = float(bc.detach())
-        history.append(rep)
+        run.history.append(rep)
         bar.set_postfix(outer=alm.outer_iteration, bc=f"{rep['bc_mse_train']:.3f}", **{
             k.split("/")[1] + "_max": f"{v:.3f}" for k, v in rep.items() if k.endswith("violation_max")})  # fmt: skip
         if ckpt is not None and rank == 0:
-            atomic_save({"policy": policy.state_dict(), "alm": alm.state_dict(), "rng": torch.get_rng_state(),
-                         "history": history}, ckpt)  # fmt: skip
+            atomic_save(run.checkpoint(), ckpt)
     bar.close()
-    return policy, alm, history
+    return run.policy, alm, run.history

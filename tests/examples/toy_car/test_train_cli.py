@@ -2,6 +2,7 @@ import dataclasses
 import json
 import os
 
+import pytest
 import torch
 
 from examples.toy_car.__main__ import main
@@ -89,18 +90,19 @@ def test_summarize_reads_results(tmp_path, capsys):
 def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
     import pytest
 
-    from examples.toy_car.train import HIERARCHICAL_SCHEDULES
+    from examples.toy_car.train import HIERARCHICAL_SCHEDULES, SCHEDULES
 
     data = Data.build(load_or_generate(TINY, tmp_path / "ds", TINY.demos, seed=0))
     strat = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, ped_sampling="stratified"))
     _, alm, hist = train("hierarchical", data, strat, seed=0, progress=False)
     assert alm.outer_iteration == TINY.train.outer and len(hist) == TINY.train.outer
-    for name, (gamma_b, gamma_a) in HIERARCHICAL_SCHEDULES.items():
+    for name in SCHEDULES:
         cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule=name))
         blocks = {b.name: b for b in make_blocks("hierarchical", data, cfg)}
         if name == "staged":  # one constant penalty, given to StagedALM
             assert blocks["pedestrian"].penalty is None and blocks["total_acc"].penalty is None
             continue
+        gamma_b, gamma_a = HIERARCHICAL_SCHEDULES[name]
         assert blocks["pedestrian"].penalty(3) == gamma_b(3) and blocks["total_acc"].penalty(3) == gamma_a(3)
     from examples.toy_car.train import STAGED
     from lexalm import StagedALM
@@ -110,13 +112,9 @@ def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
     first = STAGED["max_stage_iterations"][0]  # B's stage ends by count (A's may settle early on tiny data)
     assert isinstance(alm, StagedALM) and alm.stage_ends[0] == first
     assert alm.penalty("total_acc") == STAGED["penalty"] and len(hist) == 4
-    with pytest.raises(ValueError, match="schedule must be one of"):
-        make_blocks(
-            "hierarchical", data, dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule="x"))
-        )
-    bad = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, ped_sampling="x"))
-    with pytest.raises(ValueError, match="ped_sampling"):
-        train("hierarchical", data, bad, seed=0, progress=False)
+    for field in ("schedule", "ped_sampling", "flat_normalization"):  # a typo is an error, never another setting
+        with pytest.raises(ValueError, match=f"{field} must be one of"):
+            dataclasses.replace(TINY.train, **{field: "x"})
 
 
 def test_set_overrides_parse_as_the_field_types():
@@ -142,3 +140,30 @@ def test_torchrun_two_ranks_on_cpu(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["world_size"] == 2 and "hierarchical" in results["methods"]
     assert "Hierarchical IALM" in done.stdout
+
+
+def test_schedule_names_are_the_configs_choices():
+    import typing
+
+    from examples.toy_car.config import Schedule
+    from examples.toy_car.train import SCHEDULES
+
+    assert set(typing.get_args(Schedule)) == set(SCHEDULES)
+
+
+def test_the_inner_learning_rate_is_a_cosine_restarted_every_outer_iteration(tmp_path):
+    """The lr schedule drives the wrapper: at inner step k of every outer iteration, lr * (f + (1 - f) cos-bump)."""
+    import math
+
+    data = Data.build(load_or_generate(TINY, tmp_path / "ds", TINY.demos, seed=0))
+    from examples.toy_car.train import start
+
+    run = start("hierarchical", data, TINY, seed=0, world=1)
+    tc, seen = TINY.train, []
+    for _ in range(2 * tc.inner):
+        seen.append(run.alm.param_groups[0]["lr"])
+        run.alm.step()
+        run.lr_schedule.step()
+    f = tc.inner_lr_final
+    want = [tc.lr * (f + (1 - f) * 0.5 * (1 + math.cos(math.pi * k / tc.inner))) for k in range(tc.inner)] * 2
+    assert seen == pytest.approx(want, rel=1e-12)
