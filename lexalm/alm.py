@@ -36,8 +36,9 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import positive_finite
+from ._checks import nonnegative_int, positive_finite
 from .block import ConstraintBlock
+from .checkpoint import FORMAT_VERSION, block_record, mismatches, upgrade
 from .distributed import sync_for
 from .multipliers import MultiplierTable
 from .report import BlockReport, Report, RowStats, assemble
@@ -47,8 +48,6 @@ from .state import OuterState, Penalties
 from .update import ChunkResult, OuterUpdate, Staged
 
 __all__ = ["HierarchicalALM"]
-
-FORMAT_VERSION = 1
 
 _HOOKS = (
     "_optimizer_step_pre_hooks",
@@ -141,6 +140,7 @@ class HierarchicalALM(Optimizer):
         self.optimizer = optimizer
         self.feasibility_tol = positive_finite(feasibility_tol, "feasibility_tol")
         self.check_values = bool(check_values)
+        self._process_group = process_group
         self._sync = sync_for(process_group)
         self._blocks: dict[str, ConstraintBlock] = {b.name: b for b in blocks}
         priorities = sorted({b.priority for b in blocks})
@@ -193,6 +193,22 @@ class HierarchicalALM(Optimizer):
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         self.optimizer.add_param_group(param_group)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Everything but the hooks (as for a torch optimizer: a copy starts without them) and the process group."""
+        if self._process_group is not None and not isinstance(self._process_group, str):
+            raise TypeError(
+                f"a {type(self).__name__} with an explicit process_group cannot be pickled or copied (a process "
+                "group does not pickle); save state_dict() instead, or build it with process_group='auto'"
+            )
+        return {k: v for k, v in self.__dict__.items() if k not in _HOOKS and k != "_sync"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._sync = sync_for(self._process_group)
+        for hooks in _HOOKS:
+            setattr(self, hooks, OrderedDict())
+        self._patch_step_function()
 
     def __repr__(self) -> str:
         blocks = ", ".join(
@@ -289,7 +305,8 @@ class HierarchicalALM(Optimizer):
         is given twice.
         """
         parse_some = partial(self._parse, require_all=False)
-        return OuterUpdate(self._blocks, parse_some, self._evaluate, self._commit, defer_dense=self._sync is not None)
+        staged = OuterUpdate(self._blocks, parse_some, self._evaluate_update, self._commit, self._sync is not None)
+        return staged
 
     def report(self, residuals: Mapping[str, Residual] | None = None) -> Report:
         """Diagnostics per block and level; changes nothing.
@@ -317,46 +334,89 @@ class HierarchicalALM(Optimizer):
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
-        """The base optimizer's state, multipliers, outer counter, last report's figures and a format version.
+        """The base optimizer's state, the multipliers, the outer counter and the last update's figures, with a
+        record of the problem (:mod:`lexalm.checkpoint`) and a format version.
 
-        Loadable with ``torch.load(..., weights_only=True)``.
+        Loadable with ``torch.load(..., weights_only=True)``. State-dict pre and post hooks
+        (:meth:`~torch.optim.Optimizer.register_state_dict_pre_hook`) run as on a torch optimizer.
         """
-        return {
-            "format_version": FORMAT_VERSION,
-            "outer_iteration": self.outer_iteration,
-            "optimizer": self.optimizer.state_dict(),
-            "blocks": {
-                n: {"shape": None if t.shape is None else list(t.shape), "priority": self._blocks[n].priority}
-                for n, t in self._tables.items()
-            },
-            "multipliers": {n: t.dump() for n, t in self._tables.items()},
-            "last_update": {n: [s.values.clone(), s.rows] for n, s in self._state.figures.items()},
-        }
+        for pre_hook in self._optimizer_state_dict_pre_hooks.values():
+            pre_hook(self)
+        state_dict = self._dump()
+        for post_hook in self._optimizer_state_dict_post_hooks.values():
+            state_dict = post_hook(self, state_dict) or state_dict
+        return state_dict
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:  # type: ignore[override]
-        """Restore a :meth:`state_dict`; checks version, names and shapes first, so an error changes nothing."""
+        r"""Restore a :meth:`state_dict` of the same problem; everything is checked first, so an error changes nothing.
+
+        Refused, with a message naming the difference: another class (a StagedALM's state into a HierarchicalALM),
+        other block names, levels (swapped or merged), cones or sets, reductions, shapes or penalty at the saved
+        outer iteration; multipliers that are not finite or not in :math:`-\mathcal K^\circ`. Format 1 still
+        loads. Load pre and post hooks run as on a torch optimizer.
+        """
+        for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
+            state_dict = pre_hook(self, state_dict) or state_dict
+        self._load(state_dict)
+        for post_hook in self._optimizer_load_state_dict_post_hooks.values():
+            post_hook(self)
+
+    def _records(self, i: int) -> dict[str, dict[str, Any]]:
+        """What a checkpoint at outer iteration ``i`` says of each block (:func:`lexalm.checkpoint.block_record`)."""
+        penalties = self._penalties_at(i)
+        return {
+            n: block_record(b, self._level_of[n], self._tables[n].shape, penalties[n]) for n, b in self._blocks.items()
+        }
+
+    def _dump(self) -> dict[str, Any]:
+        i = self.outer_iteration
+        return {
+            "format_version": FORMAT_VERSION,
+            "method": type(self).__name__,
+            "outer_iteration": i,
+            "optimizer": self.optimizer.state_dict(),
+            "blocks": self._records(i),
+            "multipliers": {n: t.dump() for n, t in self._tables.items()},
+            "last_update": {n: {"figures": s.values.clone(), "rows": s.rows} for n, s in self._state.figures.items()},
+        }
+
+    def _load(self, state_dict: Mapping[str, Any]) -> None:
+        cls = type(self).__name__
         if not isinstance(state_dict, Mapping) or "format_version" not in state_dict:
-            raise ValueError("not a HierarchicalALM state dict (no 'format_version')")
+            raise ValueError(f"not a {cls} state dict (no 'format_version')")
         version = state_dict["format_version"]
-        if version != FORMAT_VERSION:
-            raise ValueError(f"state dict format version {version!r}; this lexalm reads version {FORMAT_VERSION}")
-        missing = {"outer_iteration", "optimizer", "multipliers", "last_update"} - set(state_dict)
+        if version not in (1, FORMAT_VERSION):
+            raise ValueError(
+                f"state dict format version {version!r}; this lexalm reads versions 1 and {FORMAT_VERSION}"
+            )
+        try:
+            i = nonnegative_int(state_dict.get("outer_iteration"), "state dict outer_iteration")
+        except TypeError as err:
+            raise ValueError(str(err)) from None
+        ours = self._records(i)
+        state = upgrade(state_dict, ours) if version == 1 else state_dict
+        missing = {"method", "optimizer", "blocks", "multipliers", "last_update"} - set(state)
         if missing:
             raise ValueError(f"state dict lacks {sorted(missing)}")
-        saved = dict(state_dict["multipliers"])
+        if state["method"] != cls:
+            raise ValueError(f"the state dict was written by a {state['method']}; this is a {cls}")
+        problems = mismatches(state["blocks"], ours)
+        if problems:
+            raise ValueError(f"the state dict is of another problem than this {cls}'s: " + "; ".join(problems))
+        saved = dict(state["multipliers"])
         if set(saved) != set(self._blocks):
-            raise ValueError(f"state dict has blocks {sorted(saved)}, this HierarchicalALM has {sorted(self._blocks)}")
-        i = state_dict["outer_iteration"]
-        if isinstance(i, bool) or not isinstance(i, int) or i < 0:
-            raise ValueError(f"state dict outer_iteration must be a non-negative int, got {i!r}")
-        tables = {n: self._tables[n].check(lam) for n, lam in saved.items()}
+            raise ValueError(
+                f"state dict has multipliers of blocks {sorted(saved)}, this {cls} has {sorted(self._blocks)}"
+            )
+        tables = {n: self._tables[n].check(lam, check_sign=True) for n, lam in saved.items()}
         figures = {}
-        for n, (s, r) in dict(state_dict["last_update"]).items():
-            if n not in self._blocks or not isinstance(s, Tensor) or s.shape != (4,):
+        for n, entry in dict(state["last_update"]).items():
+            s, r = (entry.get("figures"), entry.get("rows")) if isinstance(entry, Mapping) else (None, None)
+            if n not in self._blocks or not isinstance(s, Tensor) or s.shape != (4,) or not isinstance(r, int):
                 raise ValueError(f"state dict 'last_update' entry {n!r} is malformed")
-            figures[n] = RowStats(s.to(device=self._device, dtype=self._blocks[n].dtype), int(r))
+            figures[n] = RowStats(s.to(device=self._device, dtype=self._blocks[n].dtype), r)
         penalties = self._penalties_at(i)
-        self.optimizer.load_state_dict(state_dict["optimizer"])  # validates before it writes
+        self.optimizer.load_state_dict(state["optimizer"])  # validates before it writes
         for n, checked in tables.items():
             self._tables[n].load(checked)
         self._state = OuterState(i, figures)
@@ -379,7 +439,7 @@ class HierarchicalALM(Optimizer):
         lam = self._tables[name].gather(rows)
         with torch.no_grad():
             c = rows.values.detach()
-            new = F.multiplier_update(c, lam, gamma, block.cone)
+            new = F.multiplier_update(c, lam, gamma, block.cone).to(block.dtype)
             stats = RowStats.of(block.cone.displacement(c), F.shift_estimate(c, lam, gamma, block.cone))
         return ChunkResult(rows.index, new, stats)
 
@@ -452,8 +512,31 @@ class HierarchicalALM(Optimizer):
             if n in residuals
         }
 
+    def _evaluate_update(self, name: str, rows: Rows) -> ChunkResult:
+        """:meth:`_evaluate` for an outer update: new multipliers that overflow the table are an error."""
+        result = self._evaluate(name, rows)
+        if not bool(torch.isfinite(result.multipliers).all()):
+            dtype = self._blocks[name].dtype
+            raise ValueError(
+                f"block {name!r}: the multiplier update at outer iteration i={self.outer_iteration} overflows "
+                f"{dtype} (penalty {self._penalties.values[name]:g}, largest residual "
+                f"{float(rows.values.abs().max()):g}); nothing was written"
+            )
+        return result
+
     def _penalties_at(self, i: int) -> dict[str, float]:
-        return {n: penalty_at(s, i, n) for n, s in self._schedules.items()}
+        """Every block's penalty at outer iteration ``i``, checked (also against the table's dtype)."""
+        out = {}
+        for name, schedule in self._schedules.items():
+            value, dtype = penalty_at(schedule, i, name), self._blocks[name].dtype
+            limits = torch.finfo(dtype)
+            if not limits.tiny <= value <= limits.max:
+                raise ValueError(
+                    f"block {name!r}: penalty {value:g} at outer iteration i={i} is outside what the table's dtype "
+                    f"{dtype} holds ([{limits.tiny:g}, {limits.max:g}]); nothing was written"
+                )
+            out[name] = value
+        return out
 
     def _multiplier_norm(self, name: str) -> float:
         values = self._tables[name].values

@@ -35,8 +35,9 @@ class ConstraintBlock:
             from the first full residual given.
         reduction: ``"mean"`` (default) divides the block's term by the number
             of rows given; ``"sum"`` is the paper's formula as written.
-        dtype: Dtype of the multiplier table (default: the default float dtype
-            now). Lower-precision residuals are upcast to it.
+        dtype: Dtype of the multiplier table, float32 or float64 (default: the
+            default float dtype now). Lower-precision residuals are upcast to it;
+            the math of a higher-precision residual is done in its own dtype.
 
     Example:
         >>> from lexalm import ConstraintBlock, cones, schedules
@@ -80,6 +81,12 @@ class ConstraintBlock:
         dtype = torch.get_default_dtype() if self.dtype is None else self.dtype
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"{where}: dtype must be a floating torch.dtype, got {self.dtype!r}")
+        if torch.finfo(dtype).bits < 32:
+            raise TypeError(
+                f"{where}: multiplier tables cannot be {dtype} (the default dtype when dtype=None): they accumulate "
+                "increments over many outer updates, which half precision rounds away or overflows; use "
+                "dtype=torch.float32 or float64 (half-precision residuals, e.g. under autocast, are upcast to it)"
+            )
         object.__setattr__(self, "dtype", dtype)
 
     def has_rows(self, shape: tuple[int, ...]) -> bool:

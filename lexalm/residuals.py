@@ -29,7 +29,8 @@ class Rows:
     """Parsed residual rows of one block.
 
     Attributes:
-        values: Shape ``(R, *row)``, in the table's dtype.
+        values: Shape ``(R, *row)``; in the wider of the residual's and the table's dtypes (a bfloat16 residual
+            of a float32 block is upcast; a float64 one is neither rounded nor overflowed before the math).
         index: The rows' numbers in the table (1-D int64), or ``None`` for all rows.
         shape: The block's full (external) residual shape.
     """
@@ -106,7 +107,7 @@ def parse(block: ConstraintBlock, shape: tuple[int, ...] | None, value: object, 
                 f"({index.shape[0]} indices, row shape {shape[1:]})"
             )
         full = shape
-    return Rows(c.to(block.dtype), index, full)
+    return Rows(c.to(torch.promote_types(c.dtype, block.dtype)), index, full)
 
 
 def check_values(block: ConstraintBlock, rows: Rows) -> None:

@@ -17,6 +17,8 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from ._checks import finite_real
+
 __all__ = [
     "Constant",
     "Geometric",
@@ -155,11 +157,11 @@ def default_schedules(num_levels: int) -> list[Schedule]:
 
 
 def penalty_at(schedule: Schedule, i: int, name: str = "?") -> float:
-    """``schedule(i)`` as a float, checked positive and finite.
+    """``schedule(i)`` as a float, checked: a real number (not a string), positive and finite.
 
     Raises:
-        ValueError: naming the block and ``i`` when the value is not a positive
-            finite number.
+        ValueError: naming the block and ``i`` when the schedule raises or its value is not a positive finite
+            number.
 
     Example:
         >>> from lexalm.schedules import Harmonic, penalty_at
@@ -167,15 +169,19 @@ def penalty_at(schedule: Schedule, i: int, name: str = "?") -> float:
         1.0
     """
     try:
-        value = float(schedule(i))
-    except (TypeError, ValueError, OverflowError) as err:
-        raise ValueError(f"block {name!r}: penalty schedule failed at i={i}: {err}") from err
-    if not math.isfinite(value) or value <= 0:
+        value = schedule(i)
+    except Exception as err:
+        raise ValueError(f"block {name!r}: penalty schedule failed at i={i}: {type(err).__name__}: {err}") from err
+    try:
+        number = finite_real(value, "penalty")
+    except (TypeError, ValueError):
+        number = math.nan
+    if not number > 0:
         raise ValueError(
             f"block {name!r}: penalty schedule gives {value!r} at outer iteration i={i}; "
-            "penalties must be positive and finite"
+            "penalties must be positive and finite real numbers"
         )
-    return value
+    return number
 
 
 def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:

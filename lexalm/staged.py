@@ -232,9 +232,9 @@ class StagedALM(HierarchicalALM):
             self._stage_ends.append(self.outer_iteration)
 
     # ------------------------------------------------------------------ checkpoints
-    def state_dict(self) -> dict[str, Any]:
+    def _dump(self) -> dict[str, Any]:
         """:meth:`HierarchicalALM.state_dict` plus the stage, its history and the shift tables."""
-        state = super().state_dict()
+        state = super()._dump()
         state["stages"] = {
             "stage": self._stage,
             "stage_ends": list(self._stage_ends),
@@ -243,8 +243,11 @@ class StagedALM(HierarchicalALM):
         }
         return state
 
-    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        """Restore a :meth:`state_dict`; the stage part is checked before anything is written."""
+    def _load(self, state_dict: Mapping[str, Any]) -> None:
+        """The stage part is checked before anything is written, then the rest as by HierarchicalALM."""
+        method = state_dict.get("method") if isinstance(state_dict, Mapping) else None
+        if method is not None and method != type(self).__name__:
+            raise ValueError(f"the state dict was written by a {method}; this is a {type(self).__name__}")
         stages = state_dict.get("stages") if isinstance(state_dict, Mapping) else None
         keys = {"stage", "stage_ends", "shifts", "estimates"}
         if not isinstance(stages, Mapping) or not keys <= set(stages):
@@ -260,7 +263,7 @@ class StagedALM(HierarchicalALM):
             if set(saved) != set(tables):
                 raise ValueError(f"state dict {key} are for blocks {sorted(saved)}, this StagedALM's: {sorted(tables)}")
             checked[key] = {n: tables[n].check(v) for n, v in saved.items()}
-        super().load_state_dict(state_dict)
+        super()._load(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
                 tables[n].load(value)

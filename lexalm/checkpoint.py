@@ -1,0 +1,126 @@
+"""What a checkpoint of a :class:`~lexalm.HierarchicalALM` says about its problem, and what must match to load it.
+
+A state dict (format 2) carries, beside the tables, a record of every block: its
+level (which blocks share one, in which order; not the priority numbers, of which
+only the order matters), cone or set (type and parameters), reduction, shape (once
+known) and penalty at the saved outer iteration, and the class that wrote it. Loading compares the
+records with the loading ALM's and refuses any difference, naming it: multipliers
+are only meaningful for the problem they were computed on (another cone flips their
+sign, another level order or reduction changes their scale, another schedule
+changes the next inner loop). The dtype may differ (the tables are cast, as
+:meth:`torch.optim.Optimizer.load_state_dict` casts state). Format 1 (lexalm 0.1.0:
+names, shapes and priorities only) is read too, and checked as far as it can be.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .block import ConstraintBlock
+from .cones import ConvexSet
+
+__all__ = ["FORMAT_VERSION", "block_record", "cone_record", "mismatches", "upgrade"]
+
+FORMAT_VERSION = 2
+
+
+def cone_record(cone: ConvexSet) -> dict[str, Any]:
+    """A cone or set as a checkpoint records it: its class and its parameters (numbers, strings, tensors).
+
+    Example:
+        >>> from lexalm import cones
+        >>> from lexalm.checkpoint import cone_record
+        >>> cone_record(cones.Box(-1.0, 2.0))
+        {'type': 'lexalm.cones.Box', 'params': {'lower': -1.0, 'upper': 2.0}}
+    """
+    params = {}
+    for key, value in sorted(vars(cone).items()):
+        if isinstance(value, Tensor):
+            params[key] = value.detach().cpu().clone()
+        elif isinstance(value, (str, bool, numbers.Real)) or value is None:
+            params[key] = value
+    return {"type": f"{type(cone).__module__}.{type(cone).__qualname__}", "params": params}
+
+
+def block_record(block: ConstraintBlock, level: int, shape: tuple[int, ...] | None, penalty: float) -> dict[str, Any]:
+    """What a checkpoint says of one block (``penalty``: its penalty at the saved outer iteration)."""
+    return {
+        "level": level,
+        "cone": cone_record(block.cone),
+        "reduction": block.reduction,
+        "shape": None if shape is None else list(shape),
+        "penalty": penalty,
+    }
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, Tensor) or isinstance(b, Tensor):
+        return isinstance(a, Tensor) and isinstance(b, Tensor) and a.shape == b.shape and torch.equal(a.cpu(), b.cpu())
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=0.0)
+    return a == b
+
+
+def _show(value: object) -> str:
+    if isinstance(value, Mapping) and "type" in value and "params" in value:
+        params = ", ".join(f"{k}={_show(v)}" for k, v in value["params"].items())
+        return f"{str(value['type']).rsplit('.', 1)[-1]}({params})"
+    if isinstance(value, Tensor):
+        return f"tensor{tuple(value.shape)}" if value.numel() > 4 else repr(value.tolist())
+    return repr(value)
+
+
+def mismatches(saved: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Every difference between a state dict's block records and this ALM's, as sentences (empty: they match).
+
+    Args:
+        saved: The state dict's ``blocks`` entry.
+        ours: This ALM's records (:func:`block_record`), by block name.
+    """
+    if not isinstance(saved, Mapping):
+        return [f"its 'blocks' entry is not a mapping ({type(saved).__name__})"]
+    if set(saved) != set(ours):
+        return [f"it has blocks {sorted(saved)}, this one has {sorted(ours)}"]
+    out = []
+    for name, mine in ours.items():
+        theirs = saved[name]
+        if not isinstance(theirs, Mapping):
+            out.append(f"block {name!r}: its record is not a mapping")
+            continue
+        for key, value in mine.items():
+            if key not in theirs:
+                out.append(f"block {name!r}: its record lacks {key!r}")
+            elif key == "shape" and (value is None or theirs[key] is None):
+                continue  # a shape not known yet on one side: the tables' own check decides
+            elif not _same(theirs[key], value):
+                out.append(f"block {name!r}: {key} {_show(theirs[key])} in the state dict, {_show(value)} here")
+    return out
+
+
+def upgrade(state_dict: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """A format-1 state dict in format 2, its missing records taken from ``ours`` (all but names, shapes, levels).
+
+    Format 1 recorded per block only its shape and priority: the levels are derived from the priorities' order,
+    the rest cannot be checked. It was written by HierarchicalALM, or by StagedALM when it has a ``stages`` entry.
+    """
+    state = dict(state_dict)
+    blocks = state.get("blocks")
+    if not isinstance(blocks, Mapping) or not all(isinstance(r, Mapping) and "priority" in r for r in blocks.values()):
+        raise ValueError("state dict (format 1) has no valid 'blocks' entry")
+    priorities = sorted({r["priority"] for r in blocks.values()})
+    state["blocks"] = {
+        n: {**ours.get(n, {}), "level": priorities.index(r["priority"]), "shape": r.get("shape")}
+        for n, r in blocks.items()
+    }
+    state["last_update"] = {n: {"figures": s, "rows": r} for n, (s, r) in dict(state.get("last_update", {})).items()}
+    state["method"] = "StagedALM" if "stages" in state else "HierarchicalALM"
+    state["format_version"] = FORMAT_VERSION
+    return state
