@@ -10,24 +10,27 @@ its shard of the dataset (DDP, gloo on CPU, nccl on CUDA) and rank 0 evaluates.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import datetime
+import fcntl
 import json
 import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 
 from . import figures
-from .config import TrainConfig, preset
+from .config import Config, TrainConfig, preset
 from .dataset import load_or_generate
 from .evaluate import metrics, required_deceleration, rollout
 from .expert import Expert
-from .train import METHODS, Data, train
+from .train import METHODS, Data, ResumeError, train
 
 COLUMNS = {"expert": "Expert Controller", "hierarchical": "Hierarchical IALM",
            "acc_only": "Only Total Acceleration Constraint", "flat": "Both Constraints at Same Level"}  # fmt: skip
@@ -72,6 +75,35 @@ def override(train_cfg: TrainConfig, items: list[str]) -> TrainConfig:
     return dataclasses.replace(train_cfg, **changes)
 
 
+@contextlib.contextmanager
+def hold(out: Path) -> Iterator[None]:
+    """Hold ``out`` for this run (an exclusive lock on ``out/.lock``, released when the process ends, even if it
+    is killed): a second run into the same directory is refused instead of overwriting this one's files."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / ".lock").open("a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SystemExit(
+                f"another run is writing to {out} (it holds {out / '.lock'}); "
+                "wait for it to finish, or use another --out"
+            ) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write ``path`` through a temporary file of this process's own, renamed over it."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m examples.toy_car", description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="quick", choices=["quick", "paper", "tiny"])
@@ -99,6 +131,12 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = dataclasses.replace(cfg, train=override(cfg.train, args.set))
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    with hold(out) if rank == 0 else contextlib.nullcontext():
+        return run(args, cfg, out, world, rank)
+
+
+def run(args: argparse.Namespace, cfg: Config, out: Path, world: int, rank: int) -> dict:
+    """The comparison into ``out``: dataset, expert, every method's training and evaluation, tables and figures."""
     t0 = time.perf_counter()
     log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if rank == 0 else (lambda msg: None)
 
@@ -134,8 +172,11 @@ def main(argv: list[str] | None = None) -> dict:
     results["world_size"] = world
     histories = {}
     for method in args.methods:
-        policy, alm, hist = train(method, data, cfg, args.seed, ckpt=out / f"ckpt-{method}-seed{args.seed}.pt",
-                                  resume=args.resume, progress=not args.no_progress)  # fmt: skip
+        try:
+            policy, alm, hist = train(method, data, cfg, args.seed, ckpt=out / f"ckpt-{method}-seed{args.seed}.pt",
+                                      resume=args.resume, progress=not args.no_progress)  # fmt: skip
+        except ResumeError as err:
+            raise SystemExit(str(err)) from None
         report = alm.report()  # the same on every rank
         if rank > 0:
             continue
@@ -156,7 +197,7 @@ def main(argv: list[str] | None = None) -> dict:
     results["seconds"] = time.perf_counter() - t0
 
     print(table(results))
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    write_text(out / "results.json", json.dumps(results, indent=1))
     if "hierarchical" in rollouts:
         figures.environment(rollouts["expert"], rollouts["hierarchical"], demos, cfg, out / "fig1_environment.png")
     figures.acceleration_histograms(rollouts, cfg, out / "fig2_total_acceleration.png")

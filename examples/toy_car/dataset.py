@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import tensordict
@@ -59,13 +61,17 @@ def _digest(root: Path) -> dict[str, str]:
 
 
 def _why_unusable(root: Path, params: dict) -> str | None:
+    if not root.is_dir():
+        return "it is not a directory"
     meta_file = root / "dataset.json"
-    if not meta_file.exists():
+    if not meta_file.is_file():
         return "no dataset.json"
     try:
-        meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError:
-        return "dataset.json is not valid JSON"
+        meta = json.loads(meta_file.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return f"dataset.json cannot be read ({type(err).__name__})"
+    if not isinstance(meta, dict):
+        return f"dataset.json is not a JSON object (a {type(meta).__name__})"
     if meta.get("parameters") != json.loads(json.dumps(params)):
         return "it was generated with other parameters"
     if _digest(root) != meta.get("sha256"):
@@ -73,26 +79,44 @@ def _why_unusable(root: Path, params: dict) -> str | None:
     return None
 
 
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
 def load_or_generate(cfg: Config, root: Path, n: int, seed: int, log=print) -> TensorDict:
-    """The cached dataset at ``root`` if it is intact and matches; else a fresh one (written there)."""
+    """The cached dataset at ``root`` if it is intact and matches; else a fresh one (written there).
+
+    The fresh one is written to a temporary directory of its own beside ``root`` and renamed into place, so that a
+    reader never sees a part of it; if another process put an intact cache there first, that one is used.
+    """
     params = parameters(cfg, n, seed)
     root = Path(root)
-    if root.exists():
+    if root.exists() or root.is_symlink():
         why = _why_unusable(root, params)
         if why is None:
             return TensorDict.load_memmap(root / "data")
         log(f"dataset cache {root} not used: {why}; regenerating")
-        shutil.rmtree(root)
+        _remove(root)
     td = generate(cfg, n, seed)
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root.with_name(root.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    td.memmap_(tmp / "data")
-    versions = {"torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
-                "lexalm": lexalm.__version__}  # fmt: skip
-    meta = {"parameters": params, "versions": versions, "sha256": _digest(tmp), "rows": td.shape[0]}
-    (tmp / "dataset.json").write_text(json.dumps(meta, indent=1))
-    tmp.rename(root)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
+    try:
+        td.memmap_(tmp / "data")
+        versions = {"torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
+                    "lexalm": lexalm.__version__}  # fmt: skip
+        meta = {"parameters": params, "versions": versions, "sha256": _digest(tmp), "rows": td.shape[0]}
+        (tmp / "dataset.json").write_text(json.dumps(meta, indent=1))
+        try:
+            os.rename(tmp, root)
+        except OSError:  # another process wrote the cache meanwhile
+            if _why_unusable(root, params) is not None:
+                _remove(root)
+                os.rename(tmp, root)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return TensorDict.load_memmap(root / "data")
 
 

@@ -13,6 +13,7 @@ dataset, in chunks, as one outer iteration.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -185,9 +186,64 @@ class Shard:
 
 
 def atomic_save(obj: object, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """``torch.save`` to a temporary file of this process's own, then renamed over ``path``: a reader sees the old
+    file or the new one, never a part."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+class ResumeError(ValueError):
+    """A checkpoint that cannot be resumed: unreadable, or made by another run."""
+
+
+def run_record(method: str, cfg: Config, seed: int) -> dict:
+    """What a checkpoint records of the run that made it: everything that shapes training (not the evaluation)."""
+    whole = cfg.to_dict()
+    keep = ("preset", "env", "expert", "constraints", "train", "demos", "demo_time")
+    return json.loads(json.dumps({"method": method, "seed": seed, **{k: whole[k] for k in keep}}))
+
+
+def _differences(saved: object, now: object, path: str = "") -> list[str]:
+    if isinstance(saved, dict) and isinstance(now, dict):
+        keys = sorted(set(saved) | set(now))
+        return [d for k in keys for d in _differences(saved.get(k), now.get(k), f"{path}{k}.")]
+    return [] if saved == now else [f"{path[:-1]} {saved!r} there, {now!r} here"]
+
+
+def read_checkpoint(ckpt: Path, record: dict, device: torch.device | str) -> dict:
+    """The checkpoint at ``ckpt``, checked readable and made by the run ``record`` describes.
+
+    A resumed run may ask for more outer iterations than the checkpoint's run did (it continues), never fewer
+    than it has done; every other difference is refused.
+
+    Raises:
+        ResumeError: naming the file, what is wrong and what to do.
+    """
+    advice = "delete it, or run without --resume (or with another --out)"
+    try:
+        state = torch.load(ckpt, weights_only=True, map_location=device)
+    except Exception as err:
+        raise ResumeError(
+            f"checkpoint {ckpt} cannot be read ({type(err).__name__}): it is empty, truncated or not a torch "
+            f"checkpoint; {advice}"
+        ) from err
+    needed = {"run", "policy", "alm", "rng", "lr_schedule", "history"}
+    if not isinstance(state, dict) or not needed <= set(state):
+        raise ResumeError(f"checkpoint {ckpt} is not a checkpoint of this version of the toy car; {advice}")
+    done = len(state["history"])
+    saved = json.loads(json.dumps(state["run"]))
+    if done > record["train"]["outer"]:
+        raise ResumeError(f"checkpoint {ckpt} has {done} outer iterations, this run asks for train.outer = "
+                          f"{record['train']['outer']}; {advice}")  # fmt: skip
+    saved["train"]["outer"] = record["train"]["outer"]  # may grow: the run continues
+    diff = _differences(saved, record)
+    if diff:
+        raise ResumeError(f"checkpoint {ckpt} was made by another run: " + "; ".join(diff) + f"; {advice}")
+    return state
 
 
 @dataclass
@@ -200,9 +256,10 @@ class Run:
     lr_schedule: torch.optim.lr_scheduler.LRScheduler
     history: list[dict]
 
-    def checkpoint(self) -> dict:
-        return {"policy": self.policy.state_dict(), "alm": self.alm.state_dict(), "rng": torch.get_rng_state(),
-                "lr_schedule": self.lr_schedule.state_dict(), "history": self.history}  # fmt: skip
+    def checkpoint(self, record: dict) -> dict:
+        return {"run": record, "policy": self.policy.state_dict(), "alm": self.alm.state_dict(),
+                "rng": torch.get_rng_state(), "lr_schedule": self.lr_schedule.state_dict(),
+                "history": self.history}  # fmt: skip
 
     def restore(self, state: dict) -> None:
         self.policy.load_state_dict(state["policy"])
@@ -280,7 +337,11 @@ def train(
     resume: bool = False,
     progress: bool = True,
 ) -> tuple[Policy, HierarchicalALM, list[dict]]:
-    """Train one method; returns the policy, its HierarchicalALM and the report of every outer iteration."""
+    """Train one method; returns the policy, its HierarchicalALM and the report of every outer iteration.
+
+    With ``ckpt``, a checkpoint is written there after every outer iteration; with ``resume`` too, training
+    continues from it (:func:`read_checkpoint` says which checkpoints are refused).
+    """
     tc = cfg.train
     world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
     rank = dist.get_rank() if world > 1 else 0
@@ -288,8 +349,9 @@ def train(
     alm = run.alm
     shard = Shard.of(data, rank, world)  # rows rank::world
     batches = Batches(data, cfg, shard, with_b=any(b.name == "pedestrian" for b in alm.blocks))
+    record = run_record(method, cfg, seed)
     if resume and ckpt is not None and ckpt.exists():
-        run.restore(torch.load(ckpt, weights_only=True, map_location=data.td.device))
+        run.restore(read_checkpoint(ckpt, record, data.td.device))
     bar = tqdm(total=tc.outer * tc.inner, initial=alm.outer_iteration * tc.inner, desc=method,
                disable=not progress or rank > 0, dynamic_ncols=True)  # fmt: skip
     while alm.outer_iteration < tc.outer:
@@ -307,6 +369,6 @@ def train(
         bar.set_postfix(outer=alm.outer_iteration, bc=f"{rep['bc_mse_train']:.3f}", **{
             k.split("/")[1] + "_max": f"{v:.3f}" for k, v in rep.items() if k.endswith("violation_max")})  # fmt: skip
         if ckpt is not None and rank == 0:
-            atomic_save(run.checkpoint(), ckpt)
+            atomic_save(run.checkpoint(record), ckpt)
     bar.close()
     return run.policy, alm, run.history
