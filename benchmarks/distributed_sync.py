@@ -3,8 +3,8 @@
 ``torchrun --nproc_per_node 2 benchmarks/distributed_sync.py`` (CPU, gloo; ``make bench-dist``). Compares, side
 by side in one run, the two ways to give every rank the full updated table:
 
-- ``all_reduce`` (what lexalm does, :meth:`lexalm.distributed.Sync.share_rows`): every rank writes its rows' changes into
-  a zero table and one all-reduce sums them, plus an all-reduce of an int32 row count (duplicates across ranks);
+- ``all_reduce`` (what lexalm does, :meth:`lexalm.distributed.Sync.share_rows`): every rank writes its rows' changes
+  into a zero table and one all-reduce sums them, plus an all-reduce of an int32 row count (duplicates across ranks);
 - ``all_gather``: every rank gathers the others' (index, value) pairs (padded to the largest shard) and writes them.
 
 Also the whole ``HierarchicalALM.update_multipliers`` with and without the process group, and the bytes each

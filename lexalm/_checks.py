@@ -20,10 +20,14 @@ def finite_real(value: object, what: str) -> float:
         ValueError: it is NaN or infinite.
     """
     tensor = isinstance(value, Tensor) and value.numel() == 1 and value.dtype.is_floating_point
-    if tensor or (isinstance(value, numbers.Real) and not isinstance(value, bool)):
+    if not (tensor or (isinstance(value, numbers.Real) and not isinstance(value, bool))):
+        raise TypeError(f"{what} must be a real number, got {type(value).__name__} {value!r:.80}")
+    try:
         number = float(value)  # type: ignore[arg-type]
-    else:
-        raise TypeError(f"{what} must be a real number, got {type(value).__name__} {value!r}")
+    except OverflowError:  # an int beyond float's range
+        number = math.inf
+    except (RuntimeError, NotImplementedError) as err:  # a tensor without data (meta)
+        raise TypeError(f"{what} must be a real number, got a tensor that has no value ({err})") from None
     if not math.isfinite(number):
         raise ValueError(f"{what} must be finite, got {number!r}")
     return number

@@ -25,6 +25,7 @@ figures, as a :class:`~lexalm.update.ChunkResult`; pure), and
 
 from __future__ import annotations
 
+import copy
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
@@ -46,6 +47,7 @@ from .residuals import Residual, Rows, check_values, parse, table_shape
 from .schedules import Schedule, ScheduleWarning, check_hierarchy, default_schedules, penalty_at
 from .state import OuterState, Penalties
 from .update import ChunkResult, OuterUpdate, Staged
+from .weights import reference_rows, table_rows, term_scale
 
 __all__ = ["HierarchicalALM"]
 
@@ -157,6 +159,7 @@ class HierarchicalALM(Optimizer):
         self._penalties = Penalties(self._blocks, self._device)
         self._penalties.set(self._penalties_at(0))
         self._state = OuterState()
+        self._reference: int | None = None  # N, the most rows of any block, once every shape is known
         if multipliers:
             self._set_initial(multipliers)
 
@@ -201,7 +204,10 @@ class HierarchicalALM(Optimizer):
                 f"a {type(self).__name__} with an explicit process_group cannot be pickled or copied (a process "
                 "group does not pickle); save state_dict() instead, or build it with process_group='auto'"
             )
-        return {k: v for k, v in self.__dict__.items() if k not in _HOOKS and k != "_sync"}
+        # not kept: hooks, the process group, and what others patch onto this instance over the class's methods
+        # (an LR scheduler's step wrapper holds a reference to this object, not to the copy)
+        cls = type(self)
+        return {k: v for k, v in self.__dict__.items() if k not in _HOOKS and k != "_sync" and not hasattr(cls, k)}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
@@ -209,6 +215,16 @@ class HierarchicalALM(Optimizer):
         for hooks in _HOOKS:
             setattr(self, hooks, OrderedDict())
         self._patch_step_function()
+
+    def __copy__(self) -> HierarchicalALM:
+        """A shallow copy shares the base optimizer (its parameters and their state), as ``copy.copy`` of a torch
+        optimizer shares its parameter groups; lexalm's own state (tables, counter, penalties) is copied, so the
+        two never disagree about it."""
+        state = self.__getstate__()
+        own = copy.deepcopy({k: v for k, v in state.items() if k != "optimizer"})
+        other = type(self).__new__(type(self))
+        other.__setstate__({**own, "optimizer": self.optimizer})
+        return other
 
     def __repr__(self) -> str:
         blocks = ", ".join(
@@ -246,6 +262,7 @@ class HierarchicalALM(Optimizer):
 
     def to(self, device: torch.device | str) -> HierarchicalALM:
         """Move the multiplier tables (not the parameters) to ``device``; returns ``self``."""
+        torch.empty(0, device=device)  # an unavailable device fails here, before anything moved
         self._device = torch.device(device)
         for table in self._tables.values():
             table.to(self._device)
@@ -273,13 +290,17 @@ class HierarchicalALM(Optimizer):
         Only what needs no host synchronization is checked here (names, shapes,
         index dtype and length, device), unless ``check_values=True``.
         """
+        if not isinstance(objective, Tensor) or objective.numel() != 1:
+            got = f"shape {tuple(objective.shape)}" if isinstance(objective, Tensor) else type(objective).__name__
+            raise ValueError(f"the objective must be a scalar tensor (reduce the loss first, e.g. .mean()), got {got}")
         parsed = self._parse(residuals)
         if self.check_values:
             for name, rows in parsed.items():
                 check_values(self._blocks[name], rows)
-        total = self._objective_term(objective)
+        total = self._objective_term(objective.reshape(()))
         for name, rows in parsed.items():
             self._tables[name].allocate(rows.shape)
+        for name, rows in parsed.items():
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
                 rows = rows.with_values(self._sync.mean(rows.values))
             total = total + self._term(name, rows)
@@ -305,8 +326,8 @@ class HierarchicalALM(Optimizer):
         is given twice.
         """
         parse_some = partial(self._parse, require_all=False)
-        staged = OuterUpdate(self._blocks, parse_some, self._evaluate_update, self._commit, self._sync is not None)
-        return staged
+        return OuterUpdate(self._blocks, parse_some, self._evaluate_update, self._commit, self._sync is not None,
+                           version=lambda: self._state)  # fmt: skip
 
     def report(self, residuals: Mapping[str, Residual] | None = None) -> Report:
         """Diagnostics per block and level; changes nothing.
@@ -403,6 +424,8 @@ class HierarchicalALM(Optimizer):
         problems = mismatches(state["blocks"], ours)
         if problems:
             raise ValueError(f"the state dict is of another problem than this {cls}'s: " + "; ".join(problems))
+        if not isinstance(state["multipliers"], Mapping) or not isinstance(state["optimizer"], Mapping):
+            raise ValueError("state dict 'multipliers' and 'optimizer' must be mappings")
         saved = dict(state["multipliers"])
         if set(saved) != set(self._blocks):
             raise ValueError(
@@ -410,11 +433,24 @@ class HierarchicalALM(Optimizer):
             )
         tables = {n: self._tables[n].check(lam, check_sign=True) for n, lam in saved.items()}
         figures = {}
-        for n, entry in dict(state["last_update"]).items():
+        last = state["last_update"]
+        for n, entry in last.items() if isinstance(last, Mapping) else [("?", None)]:
             s, r = (entry.get("figures"), entry.get("rows")) if isinstance(entry, Mapping) else (None, None)
-            if n not in self._blocks or not isinstance(s, Tensor) or s.shape != (4,) or not isinstance(r, int):
-                raise ValueError(f"state dict 'last_update' entry {n!r} is malformed")
-            figures[n] = RowStats(s.to(device=self._device, dtype=self._blocks[n].dtype), r)
+            rows = self._tables[n].shape if n in self._tables else None
+            if (
+                n not in self._blocks
+                or not isinstance(s, Tensor)
+                or s.shape != (4,)
+                or not s.is_floating_point()
+                or s.device.type == "meta"
+                or not bool(torch.isfinite(s).all())
+                or isinstance(r, bool)
+                or not isinstance(r, int)
+                or r < 0
+                or (rows is not None and r > table_rows(self._blocks[n], rows))
+            ):
+                raise ValueError(f"state dict 'last_update' entry {n!r} is malformed: {entry!r:.120}")  # fmt: skip
+            figures[n] = RowStats(s.to(device=self._device), r)
         penalties = self._penalties_at(i)
         self.optimizer.load_state_dict(state["optimizer"])  # validates before it writes
         for n, checked in tables.items():
@@ -431,7 +467,8 @@ class HierarchicalALM(Optimizer):
         """A block's part of :meth:`lagrangian`."""
         block = self._blocks[name]
         lam = self._tables[name].gather(rows)
-        return F.penalty_term(rows.values, lam, self._penalties.tensors[name], block.cone, block.reduction)
+        value = F.penalty_term(rows.values, lam, self._penalties.tensors[name], block.cone, _own(block))
+        return self._scaled(name, rows, value)
 
     def _evaluate(self, name: str, rows: Rows) -> ChunkResult:
         """The new multipliers of ``rows`` and their report figures; pure (writes nothing)."""
@@ -488,6 +525,17 @@ class HierarchicalALM(Optimizer):
         self._state = OuterState(self.outer_iteration + 1, figures)
         self._penalties.set(penalties)
         self._advance(results)
+
+    def _scaled(self, name: str, rows: Rows, term: Tensor) -> Tensor:
+        """A block's term over ``rows`` (reduced by :func:`_own`) times its :func:`lexalm.weights.term_scale`."""
+        block = self._blocks[name]
+        if block.reduction == "mean" or (block.reduction == "sum" and rows.index is None):
+            return term
+        if self._reference is None:  # every shape is known once a Lagrangian or an update has seen every block
+            self._reference = reference_rows(self._blocks, {n: t.shape for n, t in self._tables.items()})
+            assert self._reference is not None
+        n = table_rows(block, rows.shape)
+        return term * term_scale(block, rows.count, n, self._reference, rows.index is not None)
 
     def _known(self, name: str) -> str:
         if name not in self._blocks:
@@ -553,3 +601,8 @@ class HierarchicalALM(Optimizer):
             checked[n] = table.check(lam, "initial multipliers", check_sign=True)
         for n, value in checked.items():
             self._tables[n].load(value)
+
+
+def _own(block: ConstraintBlock) -> F.Reduction:
+    """The reduction the functional core applies to a block's rows: ``"uniform"`` averages, then scales."""
+    return "mean" if block.reduction == "uniform" else block.reduction

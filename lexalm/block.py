@@ -60,19 +60,22 @@ class ConstraintBlock:
         where = f"block {self.name!r}"
         if not isinstance(self.cone, ConvexSet):
             raise TypeError(f"{where}: cone must be a lexalm.cones.ConvexSet, got {type(self.cone).__name__}")
-        if isinstance(self.priority, bool) or not isinstance(self.priority, int):
+        if isinstance(self.priority, bool) or not isinstance(self.priority, numbers.Integral):
             raise TypeError(f"{where}: priority must be an int, got {self.priority!r}")
+        object.__setattr__(self, "priority", int(self.priority))
         if self.reduction not in get_args(Reduction):
-            raise ValueError(f"{where}: reduction must be 'mean' or 'sum', got {self.reduction!r}")
+            raise ValueError(f"{where}: reduction must be 'uniform', 'mean' or 'sum', got {self.reduction!r}")
         penalty = self.penalty
         if isinstance(penalty, numbers.Real) and not isinstance(penalty, bool):
             object.__setattr__(self, "penalty", Constant(positive_finite(penalty, f"{where}: penalty")))
         elif penalty is not None and not callable(penalty):
             raise TypeError(f"{where}: penalty must be a float, a callable i -> float, or None")
         if self.shape is not None:
-            shape = tuple(self.shape)
-            if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+            if not isinstance(self.shape, (tuple, list, torch.Size)) or not all(
+                isinstance(s, numbers.Integral) and not isinstance(s, bool) and s >= 0 for s in self.shape
+            ):
                 raise ValueError(f"{where}: shape must be a tuple of non-negative ints, got {self.shape!r}")
+            shape = tuple(int(s) for s in self.shape)
             try:
                 self.cone.check_shape(shape)
             except ValueError as err:

@@ -31,7 +31,11 @@ FORMAT_VERSION = 2
 
 
 def cone_record(cone: ConvexSet) -> dict[str, Any]:
-    """A cone or set as a checkpoint records it: its class and its parameters (numbers, strings, tensors).
+    """A cone or set as a checkpoint records it: its class and its parameters (its attributes).
+
+    Numbers, strings and tensors are kept as they are, sequences and arrays as tensors or lists; anything else by
+    its ``repr``, or, where that names an address (a default ``object.__repr__``), by its type only (two such sets
+    of the same type then compare equal: give your set a ``__repr__`` that says what it is).
 
     Example:
         >>> from lexalm import cones
@@ -39,13 +43,21 @@ def cone_record(cone: ConvexSet) -> dict[str, Any]:
         >>> cone_record(cones.Box(-1.0, 2.0))
         {'type': 'lexalm.cones.Box', 'params': {'lower': -1.0, 'upper': 2.0}}
     """
-    params = {}
-    for key, value in sorted(vars(cone).items()):
-        if isinstance(value, Tensor):
-            params[key] = value.detach().cpu().clone()
-        elif isinstance(value, (str, bool, numbers.Real)) or value is None:
-            params[key] = value
-    return {"type": f"{type(cone).__module__}.{type(cone).__qualname__}", "params": params}
+    return {"type": f"{type(cone).__module__}.{type(cone).__qualname__}",
+            "params": {k: _param(v) for k, v in sorted(vars(cone).items())}}  # fmt: skip
+
+
+def _param(value: object) -> object:
+    if isinstance(value, Tensor):
+        return value.detach().cpu().clone()
+    if isinstance(value, (str, bool, numbers.Real)) or value is None:
+        return value
+    if isinstance(value, (list, tuple)):
+        return [_param(v) for v in value]
+    if hasattr(value, "__array__") and hasattr(value, "dtype"):  # a numpy array or scalar
+        return torch.as_tensor(value).detach().cpu().clone()
+    text = repr(value)
+    return f"<{type(value).__qualname__}>" if " at 0x" in text else text
 
 
 def block_record(block: ConstraintBlock, level: int, shape: tuple[int, ...] | None, penalty: float) -> dict[str, Any]:
@@ -61,9 +73,12 @@ def block_record(block: ConstraintBlock, level: int, shape: tuple[int, ...] | No
 
 def _same(a: object, b: object) -> bool:
     if isinstance(a, Tensor) or isinstance(b, Tensor):
-        return isinstance(a, Tensor) and isinstance(b, Tensor) and a.shape == b.shape and torch.equal(a.cpu(), b.cpu())
+        return (isinstance(a, Tensor) and isinstance(b, Tensor) and a.shape == b.shape and a.dtype == b.dtype
+                and torch.equal(a.cpu(), b.cpu()))  # fmt: skip
     if isinstance(a, Mapping) and isinstance(b, Mapping):
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
     if isinstance(a, float) and isinstance(b, float):
         return math.isclose(a, b, rel_tol=1e-12, abs_tol=0.0)
     return a == b
@@ -105,6 +120,13 @@ def mismatches(saved: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]) 
     return out
 
 
+def _norms(figures: object) -> object:
+    """Format 1's figures ``[sum violation², max, sum shift², max]`` as format 2's ``[2-norm, max, 2-norm, max]``."""
+    if not isinstance(figures, Tensor) or figures.shape != (4,):
+        return figures  # malformed: the loader says so
+    return torch.stack([figures[0].sqrt(), figures[1], figures[2].sqrt(), figures[3]])
+
+
 def upgrade(state_dict: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """A format-1 state dict in format 2, its missing records taken from ``ours`` (all but names, shapes, levels).
 
@@ -120,7 +142,9 @@ def upgrade(state_dict: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]
         n: {**ours.get(n, {}), "level": priorities.index(r["priority"]), "shape": r.get("shape")}
         for n, r in blocks.items()
     }
-    state["last_update"] = {n: {"figures": s, "rows": r} for n, (s, r) in dict(state.get("last_update", {})).items()}
+    state["last_update"] = {
+        n: {"figures": _norms(s), "rows": r} for n, (s, r) in dict(state.get("last_update", {})).items()
+    }
     state["method"] = "StagedALM" if "stages" in state else "HierarchicalALM"
     state["format_version"] = FORMAT_VERSION
     return state

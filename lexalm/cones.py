@@ -210,7 +210,7 @@ class Box(ConvexSet):
     """
 
     def __init__(self, lower: float | Tensor = -math.inf, upper: float | Tensor = math.inf) -> None:
-        lo, up = torch.as_tensor(lower), torch.as_tensor(upper)
+        lo, up = torch.as_tensor(lower).detach().clone(), torch.as_tensor(upper).detach().clone()  # never the caller's
         if lo.is_complex() or up.is_complex():
             raise ValueError("Box bounds must be real")
         if torch.isnan(lo).any() or torch.isnan(up).any():

@@ -7,9 +7,9 @@ processes. What is synchronized, and when:
   residual is averaged over the ranks with a differentiable all-reduce, so every rank
   evaluates the same term and DDP's gradient average gives exactly the gradient of the
   1-process Lagrangian over the union of the data. Indexed blocks use the local rows
-  only: with ``reduction="mean"`` and equal per-rank batches, DDP's average of the
-  per-rank means is the mean over the union (with ``"sum"``, multiply by the world
-  size, or DDP's average divides the term by it).
+  only: every reduction makes a block's term an unbiased estimate of the full term
+  from the rows given (:mod:`lexalm.weights`), so with equal per-rank batches DDP's
+  average of the per-rank terms' gradients is the gradient over the union.
 - **At an outer update** (once per outer iteration): first the ranks compare what they
   give (block names, shapes, dense or indexed): a mismatch raises the same
   :class:`ValueError` on every rank instead of hanging. Dense residuals are averaged
@@ -90,13 +90,18 @@ class Sync:
         return values + delta
 
     def reduce_stats(self, stats: RowStats) -> RowStats:
-        """The figures of every rank's rows together: sums of squares and row counts add, maxima take the max."""
+        """The figures of every rank's rows together: maxima take the max, 2-norms combine (scaled by their max
+        over the ranks, so that they cannot overflow), row counts add. Two all-reduces."""
         v = stats.values
-        sums = torch.stack([v[0], v[2], torch.tensor(float(stats.rows), dtype=v.dtype, device=v.device)])
-        maxima = torch.stack([v[1], v[3]])
+        top = v.clone()
+        dist.all_reduce(top, op=dist.ReduceOp.MAX, group=self.group)
+        scale = torch.where(top > 0, top, torch.ones_like(top))[[0, 2]]
+        sums = torch.cat(
+            [(v[[0, 2]] / scale).square(), torch.tensor([float(stats.rows)], dtype=v.dtype, device=v.device)]
+        )
         dist.all_reduce(sums, op=dist.ReduceOp.SUM, group=self.group)
-        dist.all_reduce(maxima, op=dist.ReduceOp.MAX, group=self.group)
-        return RowStats(torch.stack([sums[0], maxima[0], sums[1], maxima[1]]), round(float(sums[2])))
+        norms = scale * sums[:2].sqrt()
+        return RowStats(torch.stack([norms[0], top[1], norms[1], top[3]]), round(float(sums[2])))
 
 
 class _AllReduceSum(torch.autograd.Function):

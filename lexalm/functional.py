@@ -29,7 +29,8 @@ from torch import Tensor
 
 from .cones import ConvexSet, row_norms
 
-Reduction = Literal["mean", "sum"]
+Reduction = Literal["uniform", "mean", "sum"]
+"""A block's reduction (see :mod:`lexalm.weights`); the functions here take ``"mean"`` or ``"sum"``."""
 
 __all__ = [
     "Reduction",

@@ -94,20 +94,13 @@ class MultiplierTable:
             self._values = torch.zeros(internal, dtype=self.block.dtype, device=self._device)
 
     def write(self, index: Tensor | None, new: Tensor) -> None:
-        """Write rows ``index`` with ``new``; ``index=None``: ``new`` becomes the whole (allocated) table (taken, not
-        copied: pass a tensor nobody else holds)."""
+        """Write rows ``index`` with ``new`` (``None``: the whole, allocated, table); the values are copied."""
         if self._values is None:
             raise RuntimeError(f"{self.where}: write to a table that is not allocated")
         if index is None:
-            self._values = new.to(dtype=self.block.dtype).reshape(self._values.shape)
+            self._values = new.to(dtype=self.block.dtype, copy=True).reshape(self._values.shape)
         else:
             self._values.index_copy_(0, index, new.to(self._values.dtype))
-
-    def replace(self, values: Tensor) -> None:
-        """Replace the whole (allocated) table by ``values`` of its internal shape (kept, not copied)."""
-        if self._values is None or values.shape != self._values.shape:
-            raise RuntimeError(f"{self.where}: replacement of shape {tuple(values.shape)} for the table")
-        self._values = values
 
     def clear(self) -> None:
         """Back to the state of a new table: zeros of the declared shape, or nothing if none was declared."""
@@ -133,18 +126,20 @@ class MultiplierTable:
             ValueError: naming the block and what is wrong.
         """
         what = what or f"saved {self.kind}"
-        if value is None:
-            if self._shape is not None and self.block.shape is None:
-                raise ValueError(f"{self.where}: the {what} are empty but this table has a shape")
-            return Checked(self.block.shape, None)
-        if not isinstance(value, Tensor):
-            raise ValueError(f"{self.where}: {what} are not a tensor")
+        if value is None:  # an empty table: only where there never was a residual (StagedALM's estimates: none yet)
+            if self._shape is not None and self.kind == "multipliers":
+                raise ValueError(f"{self.where}: the {what} are empty but this table has a shape ({self._shape})")
+            return Checked(None, None)
+        if not isinstance(value, Tensor) or not value.is_floating_point() or value.device.type == "meta":
+            raise ValueError(f"{self.where}: {what} must be a real floating-point tensor with data, got {value!r:.80}")
         want = self._shape if self._shape is not None else tuple(value.shape)
         if tuple(value.shape) != want:
             raise ValueError(f"{self.where}: {what} have shape {tuple(value.shape)}, the block has {want}")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{self.where}: {what} contain NaN or Inf (they must be finite)")
         values = value.to(device=self._device, dtype=self.block.dtype)
         if not bool(torch.isfinite(values).all()):
-            raise ValueError(f"{self.where}: {what} contain NaN or Inf (they must be finite)")
+            raise ValueError(f"{self.where}: {what} do not fit the table's dtype {self.block.dtype} (they overflow)")
         cone = self.block.cone
         if (
             check_sign

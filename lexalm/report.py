@@ -34,9 +34,10 @@ class RowStats:
     r"""The report's figures of some rows of one block, kept as one tensor so that reading them is one host sync.
 
     Attributes:
-        values: ``[sum violation², max violation, sum shift², max shift]`` over the rows (zeros for none), where a
-            row's violation is :math:`\operatorname{dist}(c_r, \mathcal K)` and its shift the closest-feasible
-            shift estimate's norm.
+        values: ``[violation 2-norm, max violation, shift 2-norm, max shift]`` over the rows (zeros for none),
+            where a row's violation is :math:`\operatorname{dist}(c_r, \mathcal K)` and its shift the
+            closest-feasible shift estimate's norm; the 2-norms are computed scaled, so that rows of 1e20 do not
+            overflow float32.
         rows: How many rows they cover.
 
     Example:
@@ -44,9 +45,9 @@ class RowStats:
         >>> from lexalm.report import RowStats
         >>> a = RowStats.of(torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 1.0]]))
         >>> a.values.tolist(), a.rows
-        ([25.0, 5.0, 1.0, 1.0], 1)
-        >>> a.merge(RowStats.of(torch.tensor([[6.0, 8.0]]), torch.tensor([[0.0, 0.5]]))).floats()
-        (125.0, 10.0, 1.25, 1.0)
+        ([5.0, 5.0, 1.0, 1.0], 1)
+        >>> [round(v, 4) for v in a.merge(RowStats.of(torch.tensor([[6.0, 8.0]]), torch.tensor([[0.0, 0.5]]))).floats()]
+        [11.1803, 10.0, 1.118, 1.0]
     """
 
     values: Tensor
@@ -58,12 +59,13 @@ class RowStats:
         v, s = row_norms(violation), row_norms(shift)
         if v.numel() == 0:
             return cls(torch.zeros(4, dtype=v.dtype, device=v.device), 0)
-        return cls(torch.stack([v.square().sum(), v.max(), s.square().sum(), s.max()]), v.shape[0])
+        return cls(torch.stack([_norm(v), v.max(), _norm(s), s.max()]), v.shape[0])
 
     def merge(self, other: RowStats) -> RowStats:
         """The figures of the union of two disjoint row sets."""
         a, b = self.values, other.values
-        merged = torch.stack([a[0] + b[0], torch.maximum(a[1], b[1]), a[2] + b[2], torch.maximum(a[3], b[3])])
+        merged = torch.stack([torch.hypot(a[0], b[0]), torch.maximum(a[1], b[1]), torch.hypot(a[2], b[2]),
+                              torch.maximum(a[3], b[3])])  # fmt: skip
         return RowStats(merged, self.rows + other.rows)
 
     def to(self, device: torch.device | str) -> RowStats:
@@ -73,6 +75,13 @@ class RowStats:
         """The four figures as floats (one host sync)."""
         a, b, c, d = self.values.tolist()
         return a, b, c, d
+
+
+def _norm(x: Tensor) -> Tensor:
+    """The 2-norm of a 1-D tensor of non-negative values, scaled by its max so that it cannot overflow."""
+    top = x.max()
+    scale = torch.where(top > 0, top, torch.ones_like(top))
+    return scale * torch.linalg.vector_norm(x / scale)
 
 
 @dataclass(frozen=True)
@@ -111,8 +120,7 @@ class BlockReport:
     ) -> BlockReport:
         """A block's report from its :class:`RowStats` (``None``: not given, figures NaN)."""
         v = (math.nan,) * 4 if stats is None else stats.floats()
-        return cls(name, priority, level, penalty, 0 if stats is None else stats.rows,
-                   math.sqrt(v[0]), v[1], math.sqrt(v[2]), v[3], multiplier_norm)  # fmt: skip
+        return cls(name, priority, level, penalty, 0 if stats is None else stats.rows, *v, multiplier_norm)
 
 
 @dataclass(frozen=True)

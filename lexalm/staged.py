@@ -38,7 +38,7 @@ from torch.optim import Optimizer
 
 from . import functional as F
 from ._checks import finite_real, positive_finite
-from .alm import HierarchicalALM
+from .alm import HierarchicalALM, _own
 from .block import ConstraintBlock
 from .multipliers import MultiplierTable
 from .report import RowStats
@@ -185,9 +185,10 @@ class StagedALM(HierarchicalALM):
         if level < self._stage:
             c = rows.values - self._shifts[name].gather(rows)
             lam = self._tables[name].gather(rows)
-            return F.penalty_term(c, lam, self._penalties.tensors[name], block.cone, block.reduction)
+            term = F.penalty_term(c, lam, self._penalties.tensors[name], block.cone, _own(block))
+            return self._scaled(name, rows, term)
         if level == self._stage:
-            return F.distance_term(rows.values, self.distance_weight, block.cone, block.reduction)
+            return self._scaled(name, rows, F.distance_term(rows.values, self.distance_weight, block.cone, _own(block)))
         return rows.values.new_zeros(())
 
     def _evaluate(self, name: str, rows: Rows) -> ChunkResult:
@@ -204,9 +205,10 @@ class StagedALM(HierarchicalALM):
                 left = F.shift_estimate(c - s, lam, gamma, block.cone)  # what the shifted constraint still misses
                 return ChunkResult(rows.index, new, RowStats.of(violation, s + left), gap=_max_abs(left))
             if level == self._stage:
+                estimate = violation.to(block.dtype, copy=True)  # as the table keeps it (never the user's tensor)
                 estimated = self.outer_iteration > self._stage_start()  # an earlier outer update of this stage left one
-                change = _max_abs(violation - self._estimates[name].gather(rows)) if estimated else math.inf
-                return ChunkResult(rows.index, lam, RowStats.of(violation, violation), estimate=violation, gap=change)
+                change = _max_abs(estimate - self._estimates[name].gather(rows)) if estimated else math.inf
+                return ChunkResult(rows.index, lam, RowStats.of(violation, violation), estimate=estimate, gap=change)
             return ChunkResult(rows.index, lam, RowStats.of(violation, violation))
 
     def _advance(self, results: Mapping[str, list[ChunkResult]]) -> None:
@@ -252,11 +254,18 @@ class StagedALM(HierarchicalALM):
         keys = {"stage", "stage_ends", "shifts", "estimates"}
         if not isinstance(stages, Mapping) or not keys <= set(stages):
             raise ValueError("not a StagedALM state dict (no complete 'stages' entry)")
-        stage = stages["stage"]
+        stage, ends = stages["stage"], stages["stage_ends"]
         if isinstance(stage, bool) or not isinstance(stage, int) or not 0 <= stage <= len(self._levels):
             raise ValueError(f"state dict stage must be an int in [0, {len(self._levels)}], got {stage!r}")
-        if len(stages["stage_ends"]) != stage:
-            raise ValueError(f"state dict has {len(stages['stage_ends'])} stage ends for stage {stage}")
+        if not isinstance(ends, (list, tuple)) or len(ends) != stage:
+            raise ValueError(f"state dict has stage ends {ends!r} for stage {stage} (one per finished stage)")
+        i = state_dict.get("outer_iteration")
+        if (
+            not all(isinstance(e, int) and not isinstance(e, bool) for e in ends)
+            or list(ends) != sorted(ends)
+            or (ends and (ends[0] < 1 or not isinstance(i, int) or ends[-1] > i))
+        ):
+            raise ValueError(f"state dict stage ends {list(ends)} must be increasing ints in [1, {i}]")
         checked = {}
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             saved = dict(stages[key])
@@ -267,7 +276,7 @@ class StagedALM(HierarchicalALM):
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
                 tables[n].load(value)
-        self._stage, self._stage_ends = stage, [int(e) for e in stages["stage_ends"]]
+        self._stage, self._stage_ends = stage, list(ends)
 
 
 def _max_abs(t: Tensor) -> float:

@@ -84,10 +84,13 @@ class OuterUpdate:
         evaluate: Callable[[str, Rows], ChunkResult],
         commit: Callable[[Staged], None],
         defer_dense: bool = False,
+        version: Callable[[], object] = lambda: None,
     ) -> None:
-        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation and commit."""
+        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation and commit, and
+        ``version``: what identifies the ALM's state (it changes with every commit and load)."""
         self._blocks = blocks
         self._parse, self._evaluate, self._commit = parse, evaluate, commit
+        self._version, self._began = version, version()
         self._defer_dense = defer_dense  # dense residuals wait for their average over the ranks
         self._open = True
         self._staged = Staged()
@@ -97,6 +100,7 @@ class OuterUpdate:
         """Validate and stage one chunk: residuals of some blocks, some rows each."""
         if not self._open:
             raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
+        self._check_current()
         staged, blocks = self._staged, self._blocks
         parsed = self._parse(residuals)
         masks: dict[str, Tensor] = {}
@@ -117,11 +121,14 @@ class OuterUpdate:
                     first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
                     raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
                 masks[name] = mask
-        for name, rows in parsed.items():  # all checked: evaluate and stage
-            if self._defer_dense and rows.index is None:
+        results = {  # every block of the chunk evaluated (an overflow raises here) before any is staged
+            n: self._evaluate(n, rows) for n, rows in parsed.items() if not (self._defer_dense and rows.index is None)
+        }
+        for name, rows in parsed.items():
+            if name in results:
+                staged.results.setdefault(name, []).append(results[name])
+            else:  # under a process group a dense residual waits for its average over the ranks
                 staged.pending[name] = rows.with_values(rows.values.detach().clone())
-            else:
-                staged.results.setdefault(name, []).append(self._evaluate(name, rows))
             staged.shapes[name] = rows.shape
             if name in masks:
                 masks[name][slice(None) if rows.index is None else rows.index] = True
@@ -137,12 +144,21 @@ class OuterUpdate:
         if not self._open:
             raise RuntimeError("this outer update is closed")
         self._open = False
+        self._check_current()
         self._commit(self._staged)
+
+    def _check_current(self) -> None:
+        if self._version() is not self._began:
+            self._open = False
+            raise RuntimeError(
+                "the ALM changed since this outer update began (another update was committed, or a state dict "
+                "loaded): its chunks were evaluated on the old multipliers; nothing was written, start a new one"
+            )
 
     def __enter__(self) -> OuterUpdate:
         return self
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        if exc_type is None:
+        if exc_type is None and self._open:  # (already committed if commit() was called inside the block)
             self.commit()
         self._open = False

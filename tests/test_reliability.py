@@ -119,7 +119,7 @@ def test_state_dict_hooks_run_as_on_a_torch_optimizer():
 # ---------------------------------------------------------------- 2. chunk orders
 @pytest.mark.parametrize("order", ["empty-then-dense", "dense-then-empty"])
 def test_a_dense_chunk_beside_an_empty_indexed_one_is_written(order):
-    x, alm = two_level()
+    _x, alm = two_level()
     dense = torch.tensor([1.0, 2.0], dtype=F64)
     empty = (torch.zeros(0, dtype=F64), torch.zeros(0, dtype=torch.long))
     chunks = [{"low": empty}, {"low": dense, "high": torch.ones(1, dtype=F64)}]
@@ -132,7 +132,7 @@ def test_a_dense_chunk_beside_an_empty_indexed_one_is_written(order):
 
 
 def test_an_indexed_chunk_after_a_dense_one_is_refused():
-    x, alm = two_level()
+    _x, alm = two_level()
     with pytest.raises(ValueError, match="already given"), alm.outer_update() as u:
         u.add({"low": torch.ones(2, dtype=F64), "high": torch.ones(1, dtype=F64)})
         u.add({"low": (torch.ones(1, dtype=F64), torch.tensor([1]))})
@@ -198,10 +198,10 @@ def test_tampered_or_edited_checkpoints_are_refused():
 def test_a_staged_checkpoint_does_not_load_into_a_hierarchical_alm_nor_the_reverse():
     x, staged = two_level(alm_class=StagedALM)
     run(x, staged)
-    y, plain = two_level()
+    _y, plain = two_level()
     with pytest.raises(ValueError, match="StagedALM"):
         plain.load_state_dict(staged.state_dict())
-    z, staged2 = two_level(alm_class=StagedALM)
+    _z, staged2 = two_level(alm_class=StagedALM)
     with pytest.raises(ValueError, match="HierarchicalALM"):
         staged2.load_state_dict(plain.state_dict())
     assert plain.outer_iteration == staged2.outer_iteration == 0
@@ -276,7 +276,7 @@ def test_a_float64_residual_of_a_float32_block_is_not_overflowed():
     x = torch.tensor([1e39], dtype=F64, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,))])
     value = alm.lagrangian(torch.tensor(0.0), {"a": x})
-    assert value.dtype == F64 and math.isfinite(float(value))
+    assert value.dtype == F64 and math.isfinite(float(value.detach()))
     value.backward()
     assert torch.isfinite(x.grad).all()
     with pytest.raises(ValueError, match=r"block 'a'.*overflow.*float32"):
@@ -304,3 +304,210 @@ def test_a_schedule_must_return_a_number_and_its_errors_name_the_block():
     with pytest.raises(ValueError, match=r"block 'a'.*i=1.*KeyError.*no such table"):
         alm.update_multipliers({"a": torch.ones(1)})
     assert alm.outer_iteration == 0
+
+
+# ---------------------------------------------------------------- found by a red team after the fixes above
+def test_a_copy_of_an_alm_with_a_scheduler_steps_its_own_parameters_and_pickles():
+    x = torch.ones(2, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(2,))])
+    torch.optim.lr_scheduler.StepLR(alm, 10)  # patches alm.step with a wrapper that refers to alm
+    other = copy.deepcopy(alm)
+    y = other.param_groups[0]["params"][0]
+    x.grad, y.grad = torch.ones(2), torch.ones(2)
+    other.step()
+    assert torch.equal(x.detach(), torch.ones(2)) and torch.allclose(y.detach(), torch.full((2,), 0.9))
+    assert pickle.loads(pickle.dumps(alm)).outer_iteration == 0
+
+
+def test_a_shallow_copy_shares_the_parameters_but_not_the_multipliers():
+    x, alm = two_level()
+    run(x, alm, outer=1)
+    before = alm.state_dict()
+    other = copy.copy(alm)
+    assert other.optimizer is alm.optimizer
+    run(x, other, outer=2)
+    assert alm.outer_iteration == 1 and other.outer_iteration == 3
+    assert all(torch.equal(alm.multipliers(n), before["multipliers"][n]) for n in ("high", "low"))
+    assert alm.penalty("low") == before["blocks"]["low"]["penalty"]
+
+
+def test_staged_alm_keeps_a_copy_of_what_it_keeps():
+    """A Zero-cone residual passed as a view of the parameters (x.detach()) must not alias the stage's estimate:
+    the stage would then see no change and end at once on an unconverged shift."""
+
+    def stages(alias):
+        x = torch.tensor([3.0, -2.0], requires_grad=True)
+        alm = StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("hi", cones.Zero(), 0, shape=(2,)),
+                        ConstraintBlock("lo", cones.Nonpositive(), 1, shape=(1,))], tol=1e-6)  # fmt: skip
+        for _ in range(3):
+            for _ in range(5):
+                alm.zero_grad()
+                alm.lagrangian((x**2).sum(), {"hi": x, "lo": (x[0] - 5).reshape(1)}).backward()
+                alm.step()
+            v = x.detach() if alias else x.detach().clone()
+            alm.update_multipliers({"hi": v, "lo": (v[0] - 5).reshape(1)})
+        return alm.stage_ends
+
+    assert stages(alias=True) == stages(alias=False) == []
+
+
+def test_staged_stages_end_the_same_with_float64_residuals_of_float32_blocks():
+    def ends(dtype):
+        s = StagedALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1), [
+            ConstraintBlock("h", cones.Nonpositive(), 0, shape=(1,)), ConstraintBlock("l", cones.Nonpositive(), 1,
+            shape=(1,))])  # fmt: skip
+        for _ in range(20):
+            s.update_multipliers({"h": torch.tensor([1.1], dtype=dtype), "l": torch.tensor([0.3], dtype=dtype)})
+        return s.stage_ends
+
+    assert ends(torch.float64) == ends(torch.float32) == [2, 4]
+
+
+def test_a_chunk_that_overflows_stages_none_of_its_blocks():
+    x = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("a", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum"),
+        ConstraintBlock("b", cones.Nonpositive(), shape=(2,), penalty=1e30, reduction="sum")])  # fmt: skip
+    with alm.outer_update() as u:
+        u.add({"a": (torch.tensor([1.0, 1.0]), torch.tensor([0, 1])), "b": (torch.tensor([0.0]), torch.tensor([0]))})
+        with pytest.raises(ValueError, match="overflow"):
+            u.add(
+                {"a": (torch.tensor([7.0, 7.0]), torch.tensor([2, 3])), "b": (torch.tensor([1e10]), torch.tensor([1]))}
+            )
+        u.add({"a": (torch.tensor([2.0, 2.0]), torch.tensor([2, 3])), "b": (torch.tensor([0.0]), torch.tensor([1]))})
+    assert alm.multipliers("a").tolist() == [-1.0, -1.0, -2.0, -2.0]
+
+
+def test_an_outer_update_left_open_across_another_update_or_a_load_is_refused():
+    x, alm = two_level()
+    run(x, alm, outer=1)
+    saved = alm.state_dict()
+    r = residuals(x.detach())
+    with pytest.raises(RuntimeError, match="changed since this outer update began"), alm.outer_update() as u:
+        u.add(r)
+        alm.update_multipliers(r)  # another update commits first
+    assert alm.outer_iteration == 2
+    with pytest.raises(RuntimeError, match="changed"), alm.outer_update() as u:
+        u.add(r)
+        alm.load_state_dict(saved)
+    assert alm.outer_iteration == 1
+    with alm.outer_update() as u:  # calling commit() inside the block commits once
+        u.add(r)
+        u.commit()
+    assert alm.outer_iteration == 2
+
+
+def test_malformed_stage_ends_are_refused_before_anything_is_written():
+    x, staged = two_level(alm_class=StagedALM)
+    run(x, staged)
+    good = staged.state_dict()
+    _y, fresh = two_level(alm_class=StagedALM)
+    for ends in (["x"], [None], [99, 100], [2.7, 3], [2, 1], [0, 2]):
+        bad = {**good, "stages": {**good["stages"], "stage_ends": ends}}
+        with pytest.raises(ValueError, match="stage ends"):
+            fresh.load_state_dict(bad)
+        assert fresh.outer_iteration == 0 and fresh.stage == 0
+
+
+def test_a_custom_set_s_parameters_are_compared_whatever_their_type():
+    class Ball(cones.ConvexSet):
+        event_ndim = 1
+
+        def __init__(self, center, radius):
+            self.center, self.radius = tuple(center), radius
+
+        def project(self, z):
+            c = torch.tensor(self.center, dtype=z.dtype)
+            d = z - c
+            n = d.norm(dim=-1, keepdim=True).clamp_min(self.radius)
+            return c + d * (self.radius / n)
+
+    def make(center):
+        x = torch.zeros(2, requires_grad=True)
+        return HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("b", Ball(center, 1.0), shape=(2,))])
+
+    a = make((0.0, 0.0))
+    a.update_multipliers({"b": torch.tensor([3.0, 0.0])})
+    with pytest.raises(ValueError, match="cone"):
+        make((5.0, 5.0)).load_state_dict(a.state_dict())
+    make((0.0, 0.0)).load_state_dict(a.state_dict())
+
+
+def test_integer_schedules_that_outgrow_floats_name_the_block():
+    x = torch.zeros(1, requires_grad=True)
+    with pytest.raises(ValueError, match=r"block 'a'.*i=1024"):
+        alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,),
+                              penalty=lambda i: 2**i)], check_schedules=False)  # fmt: skip
+        alm._penalties_at(1024)
+    with pytest.warns(schedules.ScheduleWarning, match="'a'"):
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 2**i)])
+
+
+def test_a_failed_move_changes_nothing():
+    x, alm = two_level()
+    with pytest.raises((RuntimeError, AssertionError, ValueError)):
+        alm.to("cuda:99" if torch.cuda.is_available() else "cuda")
+    run(x, alm, outer=1)  # still works on its own device
+    assert alm.multipliers("low").device.type == "cpu"
+
+
+def test_malformed_checkpoint_entries_are_refused_and_change_nothing():
+    x, alm = two_level()
+    run(x, alm)
+    good = alm.state_dict()
+    fig = good["last_update"]["low"]
+    bad = [
+        {**good, "last_update": {**good["last_update"], "low": {**fig, "figures": torch.full((4,), math.nan)}}},
+        {**good, "last_update": {**good["last_update"], "low": {**fig, "rows": -3}}},
+        {**good, "last_update": {**good["last_update"], "low": {**fig, "rows": 999}}},
+        {**good, "last_update": {**good["last_update"], "low": {**fig, "rows": True}}},
+        {**good, "last_update": "nope"},
+        {**good, "multipliers": {**good["multipliers"], "low": None}},
+        {**good, "multipliers": {**good["multipliers"], "low": torch.zeros(2, dtype=torch.complex64)}},
+        {**good, "multipliers": {**good["multipliers"], "low": torch.zeros(2, device="meta")}},
+        {**good, "multipliers": [good["multipliers"]["low"]]},
+        {**good, "optimizer": None},
+    ]
+    _y, fresh = two_level()
+    for state in bad:
+        with pytest.raises(ValueError):
+            fresh.load_state_dict(state)
+        assert fresh.outer_iteration == 0 and fresh.multipliers("low").abs().sum() == 0
+
+
+def test_a_reload_reports_the_same_figures_as_before():
+    """Figures of float64 residuals of float32 blocks keep their precision through a checkpoint (they were cast to
+    float32 on load, and a shift just under the tolerance could read above it after a resume)."""
+
+    def make():
+        return HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
+                               [ConstraintBlock("a", cones.Nonpositive(), shape=(1,), penalty=1.0)])  # fmt: skip
+
+    alm = make()
+    alm.update_multipliers({"a": torch.tensor([0.99999999e-3], dtype=F64)})
+    other = make()
+    other.load_state_dict(alm.state_dict())
+    assert other.report().block("a").shift_max == alm.report().block("a").shift_max == 0.99999999e-3
+
+
+def test_box_bounds_are_copied_and_objectives_must_be_scalars_and_shapes_tuples():
+    import numpy as np
+
+    lower = torch.zeros(2)
+    box = cones.Box(lower, 1.0)
+    lower.fill_(5.0)
+    assert box.project(torch.tensor([0.5, 0.5])).tolist() == [0.5, 0.5]
+    x, alm = two_level()
+    with pytest.raises(ValueError, match="scalar"):
+        alm.lagrangian(torch.zeros(3), residuals(x))
+    with pytest.raises(ValueError, match="shape must be a tuple"):
+        ConstraintBlock("s", cones.Zero(), shape=3)
+    b = ConstraintBlock("n", cones.Zero(), priority=np.int64(2), shape=(np.int64(3),))
+    assert b.priority == 2 and b.shape == (3,) and type(b.shape[0]) is int
+
+
+def test_report_figures_do_not_overflow_float32():
+    alm = HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
+                          [ConstraintBlock("a", cones.Nonpositive(), shape=(4,), penalty=1e-12)])  # fmt: skip
+    alm.update_multipliers({"a": torch.full((4,), 2e19)})
+    assert alm.report().block("a").violation_norm == pytest.approx(4e19, rel=1e-5)

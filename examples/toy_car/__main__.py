@@ -68,11 +68,16 @@ def override(train_cfg: TrainConfig, items: list[str]) -> TrainConfig:
         if not sep or name not in fields:
             raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
         current = getattr(train_cfg, name)
-        if isinstance(current, tuple):
-            changes[name] = tuple(int(v) for v in value.split(","))
-        else:
-            changes[name] = type(current)(value)
-    return dataclasses.replace(train_cfg, **changes)
+        try:
+            changes[name] = (
+                tuple(int(v) for v in value.split(",")) if isinstance(current, tuple) else type(current)(value)
+            )
+        except ValueError:
+            raise SystemExit(f"--set {item!r}: {name} takes a {type(current).__name__}, like {current!r}") from None
+    try:
+        return dataclasses.replace(train_cfg, **changes)
+    except ValueError as err:
+        raise SystemExit(f"--set: {err}") from None
 
 
 @contextlib.contextmanager

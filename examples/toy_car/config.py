@@ -86,6 +86,13 @@ class TrainConfig:
             choices = get_args(kind)
             if choices and isinstance(choices[0], str) and getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {list(choices)}, got {getattr(self, name)!r}")
+        counts = {"batch": self.batch, "outer": self.outer, "inner": self.inner, "ped_batch": self.ped_batch}
+        for name, value in {**counts, **{f"hidden[{k}]": h for k, h in enumerate(self.hidden)}}.items():
+            if value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value}")
+        if not self.lr > 0 or not self.weight_decay >= 0 or not 0 < self.inner_lr_final <= 1:
+            raise ValueError(f"need lr > 0, weight_decay >= 0, 0 < inner_lr_final <= 1; got {self.lr}, "
+                             f"{self.weight_decay}, {self.inner_lr_final}")  # fmt: skip
 
 
 @dataclass(frozen=True)

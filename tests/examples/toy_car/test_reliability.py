@@ -87,9 +87,8 @@ def test_resume_over_an_unreadable_checkpoint_names_the_file_and_what_to_do(tmp_
 def test_a_second_run_into_the_same_out_is_refused_while_the_first_holds_it(tmp_path):
     from examples.toy_car.__main__ import hold
 
-    with hold(tmp_path):
-        with pytest.raises(SystemExit, match="another run"):
-            main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--methods", "acc_only"])
+    with hold(tmp_path), pytest.raises(SystemExit, match="another run"):
+        main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--methods", "acc_only"])
     main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--methods", "acc_only"])  # released
     assert not list(tmp_path.rglob("*.tmp")), "a temporary file was left behind"
 
@@ -127,3 +126,11 @@ def test_a_broken_dataset_cache_is_regenerated(tmp_path, breakage):
     msgs = []
     again = load_or_generate(TINY, root, 4, seed=0, log=msgs.append)
     assert msgs and "regenerating" in msgs[0] and torch.equal(again["action"], expected)
+
+
+@pytest.mark.parametrize("item", ["inner=0", "hidden=16,x", "schedule=bogus", "lr=-1", "outer=1.5", "inner_lr_final=2"])
+def test_bad_set_values_are_a_cli_error(item):
+    from examples.toy_car.__main__ import override
+
+    with pytest.raises(SystemExit, match="--set"):
+        override(TINY.train, [item])

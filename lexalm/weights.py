@@ -1,0 +1,114 @@
+r"""How much one row of each block weighs in the Lagrangian, and whether the levels' weights keep their order.
+
+The theory compares levels row by row: in the sum form each row of a block with
+penalty :math:`\gamma` weighs :math:`\gamma`, and the limit is lexicographic when the
+ratio of a row's weight on a level to a row's weight on the level above tends to 0.
+A block's ``reduction`` scales its rows (with :math:`N_b` the block's rows and
+:math:`N` the most rows of any block of the ALM):
+
+========== ================================ ==========================================
+reduction  a row's weight                   for
+========== ================================ ==========================================
+uniform    :math:`\gamma / N`               the default: every row of every block alike,
+                                            so levels compare as their schedules say
+mean       :math:`\gamma / N_b`             a block averaged on its own (its rows weigh
+                                            more the fewer they are)
+sum        :math:`\gamma`                   the paper's formula as written
+========== ================================ ==========================================
+
+For a single block ``uniform`` and ``mean`` coincide. With rows given by index (a
+minibatch of :math:`R` of them, a uniform sample of the block's rows), the block's
+term is an unbiased estimate of its full term: the mean over the :math:`R` rows
+times :math:`N_b/N` under ``uniform``, the mean under ``mean``, the sum times
+:math:`N_b/R` under ``sum`` — so that the inner problem has the penalty the
+multiplier update uses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+from .block import ConstraintBlock
+from .schedules import Schedule, penalty_at
+
+__all__ = ["inversions", "reference_rows", "row_weight", "table_rows", "term_scale"]
+
+
+def table_rows(block: ConstraintBlock, shape: tuple[int, ...]) -> int:
+    """How many rows (multipliers' rows) a block of full residual ``shape`` has: 1 without a row dim."""
+    return shape[0] if block.has_rows(shape) else 1
+
+
+def reference_rows(blocks: Mapping[str, ConstraintBlock], shapes: Mapping[str, tuple[int, ...] | None]) -> int | None:
+    """:math:`N`, the most rows of any block (at least 1); ``None`` while a block's shape is unknown."""
+    if any(shapes.get(n) is None for n in blocks):
+        return None
+    return max(1, *(table_rows(b, shapes[n]) for n, b in blocks.items()))  # type: ignore[arg-type]
+
+
+def term_scale(block: ConstraintBlock, given: int, rows: int, reference: int, indexed: bool) -> float:
+    """The factor on a block's term as the functional core reduces it (the mean of the ``given`` rows for
+    ``uniform`` and ``mean``, their sum for ``sum``), so that rows given by index estimate the full term."""
+    if block.reduction == "uniform":
+        return rows / reference
+    if block.reduction == "sum" and indexed:
+        return rows / max(given, 1)
+    return 1.0
+
+
+def row_weight(block: ConstraintBlock, penalty: float, rows: int, reference: int) -> float:
+    """The weight of one of the block's rows in the Lagrangian (the sum form's penalty of that row)."""
+    if block.reduction == "sum":
+        return penalty
+    return penalty / max(reference if block.reduction == "uniform" else rows, 1)
+
+
+def inversions(
+    levels: Sequence[Sequence[str]],
+    blocks: Mapping[str, ConstraintBlock],
+    schedules: Mapping[str, Schedule],
+    rows: Mapping[str, int],
+    horizon: int = 10_000,
+    allowed: int = 3,
+) -> list[str]:
+    """Successive levels whose row weights are inverted (a row below weighs more than a row above) for more than
+    ``allowed`` outer iterations within ``horizon``; one message per pair, saying which blocks and until when.
+
+    Example:
+        >>> from lexalm import ConstraintBlock, cones, schedules
+        >>> from lexalm.weights import inversions
+        >>> cap = ConstraintBlock("cap", cones.Nonpositive(), priority=0, penalty=15.0, reduction="mean")
+        >>> floor = ConstraintBlock("floor", cones.Nonnegative(), priority=1, penalty=schedules.Harmonic(5.0),
+        ...                         reduction="mean")
+        >>> blocks = {"cap": cap, "floor": floor}
+        >>> sched = {n: b.penalty for n, b in blocks.items()}
+        >>> print(inversions([["cap"], ["floor"]], blocks, sched, {"cap": 201, "floor": 1})[0])  # doctest: +ELLIPSIS
+        levels 0 and 1: a row of 'floor' (1 row, reduction 'mean') weighs more than a row of 'cap' (201 rows, ...
+    """
+    reference = max(1, *rows.values())
+    out = []
+    for p in range(len(levels) - 1):
+        last, worst = -1, None
+        for i in range(horizon):
+            high = {n: row_weight(blocks[n], penalty_at(schedules[n], i, n), rows[n], reference) for n in levels[p]}
+            low = {n: row_weight(blocks[n], penalty_at(schedules[n], i, n), rows[n], reference) for n in levels[p + 1]}
+            h, lo = min(high, key=high.__getitem__), max(low, key=low.__getitem__)
+            if low[lo] >= high[h]:
+                last = i
+                worst = worst or (lo, h, low[lo] / high[h])
+        if last >= allowed and worst is not None:
+            lo, h, ratio = worst
+            until = (
+                f"until outer iteration {last + 1}" if last < horizon - 1 else f"for all {horizon} iterations checked"
+            )
+            out.append(
+                f"levels {p} and {p + 1}: a row of {lo!r} ({_rows(rows[lo])}, reduction {blocks[lo].reduction!r}) "
+                f"weighs more than a row of {h!r} ({_rows(rows[h])}, reduction {blocks[h].reduction!r}) {until} "
+                f"({ratio:.3g} times as much at first): the lower level outweighs the higher one; use "
+                "reduction='uniform' (the default) or penalties that fall faster below"
+            )
+    return out
+
+
+def _rows(n: int) -> str:
+    return f"{n} row" if n == 1 else f"{n} rows"
