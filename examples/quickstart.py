@@ -11,7 +11,7 @@ Run: python examples/quickstart.py
 
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules
+from lexalm import ConstraintBlock, HierarchicalALM, cones
 
 torch.manual_seed(0)
 torch.set_num_threads(1)  # small networks run fastest on one thread
@@ -24,13 +24,9 @@ opt = torch.optim.Adam(model.parameters(), lr=3e-3)
 alm = HierarchicalALM(
     opt,
     [
-        # Under the default "mean" reduction a row's weight is penalty / rows: the cap's
-        # 201 rows against the floor's 26 slow the paper's schedule (15 over 5/(i+1))
-        # by 201/26, so the cap's penalty grows here: 15 (i+1).
-        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(201,), penalty=schedules.Polynomial(15, 1)),
+        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(201,)),
         ConstraintBlock("floor", cones.Nonnegative(), priority=1, shape=(int(floor_rows.sum()),)),
     ],
-    feasibility_tol=1e-2,
 )
 
 

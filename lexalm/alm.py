@@ -26,6 +26,7 @@ figures, as a :class:`~lexalm.update.ChunkResult`; pure), and
 from __future__ import annotations
 
 import copy
+import math
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
@@ -39,15 +40,16 @@ from torch.optim import Optimizer
 from . import functional as F
 from ._checks import nonnegative_int, positive_finite
 from .block import ConstraintBlock
-from .checkpoint import FORMAT_VERSION, block_record, mismatches, upgrade
+from .checkpoint import FORMAT_VERSION, block_record, dump_history, load_history, mismatches, upgrade
 from .distributed import sync_for
 from .multipliers import MultiplierTable
 from .report import BlockReport, Report, RowStats, assemble
 from .residuals import Residual, Rows, check_values, parse, table_shape
-from .schedules import Schedule, ScheduleWarning, check_hierarchy, default_schedules, penalty_at
+from .schedules import Scaled, Schedule, ScheduleWarning, check_hierarchy, default_schedules, penalty_at
 from .state import OuterState, Penalties
+from .status import Limit, Point, Status, decide, keep
 from .update import ChunkResult, OuterUpdate, Staged
-from .weights import reference_rows, table_rows, term_scale
+from .weights import inversions, level_factors, level_rates, reference_rows, table_rows, term_scale
 
 __all__ = ["HierarchicalALM"]
 
@@ -149,17 +151,22 @@ class HierarchicalALM(Optimizer):
         self._levels: list[list[str]] = [[b.name for b in blocks if b.priority == p] for p in priorities]
         self._level_of: dict[str, int] = {n: k for k, level in enumerate(self._levels) for n in level}
         defaults = default_schedules(len(priorities))
-        self._schedules: dict[str, Schedule] = {
+        # the schedules as given; blocks without a penalty take their level's default, scaled down by the levels'
+        # row counts once every shape is known (_settle): then no row outweighs a row of the level above
+        self._given: dict[str, Schedule] = {
             b.name: b.penalty if b.penalty is not None else defaults[self._level_of[b.name]] for b in blocks
         }
+        self._schedules: dict[str, Schedule] = dict(self._given)
+        self._check_weights = check_schedules
         if device is None:
             device = next((p.device for g in optimizer.param_groups for p in g["params"]), torch.device("cpu"))
         self._device = torch.device(device)
         self._tables = {b.name: MultiplierTable(b, self._device) for b in blocks}
+        self._reference: int | None = None  # N, the most rows of any block, once every shape is known
+        self._settle({n: t.shape for n, t in self._tables.items()}, stacklevel=3)
         self._penalties = Penalties(self._blocks, self._device)
         self._penalties.set(self._penalties_at(0))
         self._state = OuterState()
-        self._reference: int | None = None  # N, the most rows of any block, once every shape is known
         if multipliers:
             self._set_initial(multipliers)
 
@@ -300,6 +307,9 @@ class HierarchicalALM(Optimizer):
         total = self._objective_term(objective.reshape(()))
         for name, rows in parsed.items():
             self._tables[name].allocate(rows.shape)
+        if self._reference is None:  # the first time every shape is known
+            self._settle({n: t.shape for n, t in self._tables.items()})
+            self._penalties.set(self._penalties_at(self.outer_iteration))
         for name, rows in parsed.items():
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
                 rows = rows.with_values(self._sync.mean(rows.values))
@@ -350,8 +360,25 @@ class HierarchicalALM(Optimizer):
             [BlockReport.from_stats(n, self._blocks[n].priority, k, penalty[n], figures.get(n), norm(n)) for n in names]
             for k, names in enumerate(self._levels)
         ]
-        given = [all(n in figures for n in names) for names in self._levels]
-        return assemble(levels, given, self.feasibility_tol, self.outer_iteration, source, type(self).__name__)
+        return assemble(levels, self._decisions(), self.feasibility_tol, self.outer_iteration, source,
+                        type(self).__name__)  # fmt: skip
+
+    def _decisions(self) -> list[tuple[Status, Limit, Limit]]:
+        """Each level's status and limits by :func:`lexalm.status.decide` (unknown: no rows at the last update)."""
+        out = []
+        last = self._state.figures
+        for k, level in enumerate(self._levels):
+            history = self._state.history[k] if k < len(self._state.history) else ()
+            if not all(n in last for n in level) or all(last[n].rows == 0 for n in level):
+                history = ()
+            elif not history:  # figures without a history (a format-1 checkpoint): the rule starts over
+                figures = [last[n].floats() for n in level if last[n].rows > 0]
+                shift, viol = max(f[3] for f in figures), max(f[1] for f in figures)
+                if math.isfinite(shift) and math.isfinite(viol):
+                    out.append(("not settled", Limit(shift, math.inf), Limit(viol, math.inf)))
+                    continue
+            out.append(decide(history, self.feasibility_tol))
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
@@ -382,9 +409,9 @@ class HierarchicalALM(Optimizer):
         for post_hook in self._optimizer_load_state_dict_post_hooks.values():
             post_hook(self)
 
-    def _records(self, i: int) -> dict[str, dict[str, Any]]:
+    def _records(self, i: int, schedules: Mapping[str, Schedule] | None = None) -> dict[str, dict[str, Any]]:
         """What a checkpoint at outer iteration ``i`` says of each block (:func:`lexalm.checkpoint.block_record`)."""
-        penalties = self._penalties_at(i)
+        penalties = self._penalties_at(i, schedules)
         return {
             n: block_record(b, self._level_of[n], self._tables[n].shape, penalties[n]) for n, b in self._blocks.items()
         }
@@ -399,6 +426,7 @@ class HierarchicalALM(Optimizer):
             "blocks": self._records(i),
             "multipliers": {n: t.dump() for n, t in self._tables.items()},
             "last_update": {n: {"figures": s.values.clone(), "rows": s.rows} for n, s in self._state.figures.items()},
+            "history": [dump_history(h) for h in self._state.history],
         }
 
     def _load(self, state_dict: Mapping[str, Any]) -> None:
@@ -414,7 +442,14 @@ class HierarchicalALM(Optimizer):
             i = nonnegative_int(state_dict.get("outer_iteration"), "state dict outer_iteration")
         except TypeError as err:
             raise ValueError(str(err)) from None
-        ours = self._records(i)
+        given = state_dict.get("multipliers")
+        shapes = {  # where this ALM has not seen a residual yet, the shapes the state dict holds
+            n: t.shape or (tuple(given[n].shape) if isinstance(given, Mapping) and isinstance(given.get(n), Tensor)
+                           else None)
+            for n, t in self._tables.items()
+        }  # fmt: skip
+        settled = self._settled(shapes) if self._reference is None else None  # (applied with the writes below)
+        ours = self._records(i, settled[1] if settled else None)
         state = upgrade(state_dict, ours) if version == 1 else state_dict
         missing = {"method", "optimizer", "blocks", "multipliers", "last_update"} - set(state)
         if missing:
@@ -451,11 +486,14 @@ class HierarchicalALM(Optimizer):
             ):
                 raise ValueError(f"state dict 'last_update' entry {n!r} is malformed: {entry!r:.120}")  # fmt: skip
             figures[n] = RowStats(s.to(device=self._device), r)
-        penalties = self._penalties_at(i)
+        history = load_history(state.get("history"), len(self._levels), i)
+        penalties = self._penalties_at(i, settled[1] if settled else None)
         self.optimizer.load_state_dict(state["optimizer"])  # validates before it writes
+        if settled is not None:
+            self._settle(shapes)
         for n, checked in tables.items():
             self._tables[n].load(checked)
-        self._state = OuterState(i, figures)
+        self._state = OuterState(i, figures, history)
         self._penalties.set(penalties)
 
     # ------------------------------------------------------------------ the variant's hooks
@@ -493,7 +531,9 @@ class HierarchicalALM(Optimizer):
         missing = [n for n in self._blocks if n not in staged.names()]
         if missing:
             raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
-        penalties = self._penalties_at(self.outer_iteration + 1)
+        shapes = {n: t.shape or staged.shapes.get(n) for n, t in self._tables.items()}
+        settled = self._settled(shapes) if self._reference is None else None  # (applied with the writes below)
+        penalties = self._penalties_at(self.outer_iteration + 1, settled[1] if settled else None)
         results = {n: list(chunks) for n, chunks in staged.results.items()}
         shared: dict[str, Tensor] = {}  # under a process group: indexed blocks' new tables, all ranks' rows in them
         sync = self._sync
@@ -513,7 +553,10 @@ class HierarchicalALM(Optimizer):
                                           dtype=self._blocks[name].dtype, device=self._device)  # fmt: skip
                 shared[name] = sync.share_rows(current, [(c.index, c.multipliers) for c in chunks], name)
                 figures[name] = sync.reduce_stats(figures[name])
+        state = self._next_state(figures, staged.shapes)
         # everything is checked: write
+        if settled is not None:
+            self._settle(shapes)
         for name, chunks in results.items():
             table = self._tables[name]
             table.allocate(staged.shapes[name])
@@ -522,20 +565,62 @@ class HierarchicalALM(Optimizer):
             else:
                 for chunk in chunks:
                     table.write(chunk.index, chunk.multipliers)
-        self._state = OuterState(self.outer_iteration + 1, figures)
+        self._state = state
         self._penalties.set(penalties)
         self._advance(results)
+
+    def _next_state(self, figures: Mapping[str, RowStats], shapes: Mapping[str, tuple[int, ...]]) -> OuterState:
+        """The state after an update with ``figures``: the counter advanced, each level's history extended."""
+        rows = {n: table_rows(b, shapes[n]) for n, b in self._blocks.items()}
+        rates = level_rates(self._levels, self._blocks, self._penalties.values, rows)
+        names = list(figures)
+        values = torch.stack([figures[n].values.double() for n in names]).tolist()  # one host sync
+        floats = dict(zip(names, values))
+        history = []
+        for k, level in enumerate(self._levels):
+            old = self._state.history[k] if k < len(self._state.history) else ()
+            given = [floats[n] for n in level if figures[n].rows > 0]
+            if given:  # a level given no rows adds nothing to its history
+                point = Point(self.outer_iteration + 1, rates[k], max(f[3] for f in given), max(f[1] for f in given))
+                old = keep((*old, point))
+            history.append(old)
+        return OuterState(self.outer_iteration + 1, figures, tuple(history))
 
     def _scaled(self, name: str, rows: Rows, term: Tensor) -> Tensor:
         """A block's term over ``rows`` (reduced by :func:`_own`) times its :func:`lexalm.weights.term_scale`."""
         block = self._blocks[name]
         if block.reduction == "mean" or (block.reduction == "sum" and rows.index is None):
             return term
-        if self._reference is None:  # every shape is known once a Lagrangian or an update has seen every block
-            self._reference = reference_rows(self._blocks, {n: t.shape for n, t in self._tables.items()})
-            assert self._reference is not None
+        assert self._reference is not None  # lagrangian settles every shape first
         n = table_rows(block, rows.shape)
         return term * term_scale(block, rows.count, n, self._reference, rows.index is not None)
+
+    def _settled(self, shapes: Mapping[str, tuple[int, ...] | None]) -> tuple[int, dict[str, Schedule]] | None:
+        """For these shapes: the most rows of any block, and the schedules with the defaults' row factors (None
+        while a shape is unknown); writes nothing."""
+        reference = reference_rows(self._blocks, shapes)
+        if reference is None:
+            return None
+        rows = {n: table_rows(b, shapes[n]) for n, b in self._blocks.items()}  # type: ignore[arg-type]
+        factor = level_factors(self._levels, self._blocks, rows)
+        schedules = {
+            n: Scaled(s, factor[self._level_of[n]])
+            if self._blocks[n].penalty is None and factor[self._level_of[n]] != 1.0
+            else s
+            for n, s in self._given.items()
+        }
+        return reference, schedules
+
+    def _settle(self, shapes: Mapping[str, tuple[int, ...] | None], stacklevel: int = 4) -> None:
+        """Once every shape is known: fix N and the defaults' factors, and warn if given penalties invert levels."""
+        settled = self._settled(shapes)
+        if settled is None or self._reference is not None:
+            return
+        self._reference, self._schedules = settled
+        if self._check_weights and len(self._levels) > 1:
+            rows = {n: table_rows(b, shapes[n]) for n, b in self._blocks.items()}  # type: ignore[arg-type]
+            for msg in inversions(self._levels, self._blocks, self._schedules, rows):
+                warnings.warn(msg, ScheduleWarning, stacklevel=stacklevel)
 
     def _known(self, name: str) -> str:
         if name not in self._blocks:
@@ -572,10 +657,10 @@ class HierarchicalALM(Optimizer):
             )
         return result
 
-    def _penalties_at(self, i: int) -> dict[str, float]:
+    def _penalties_at(self, i: int, schedules: Mapping[str, Schedule] | None = None) -> dict[str, float]:
         """Every block's penalty at outer iteration ``i``, checked (also against the table's dtype)."""
         out = {}
-        for name, schedule in self._schedules.items():
+        for name, schedule in (schedules or self._schedules).items():
             value, dtype = penalty_at(schedule, i, name), self._blocks[name].dtype
             limits = torch.finfo(dtype)
             if not limits.tiny <= value <= limits.max:

@@ -24,8 +24,9 @@ from torch import Tensor
 
 from .block import ConstraintBlock
 from .cones import ConvexSet
+from .status import Point
 
-__all__ = ["FORMAT_VERSION", "block_record", "cone_record", "mismatches", "upgrade"]
+__all__ = ["FORMAT_VERSION", "block_record", "cone_record", "dump_history", "load_history", "mismatches", "upgrade"]
 
 FORMAT_VERSION = 2
 
@@ -148,3 +149,32 @@ def upgrade(state_dict: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]
     state["method"] = "StagedALM" if "stages" in state else "HierarchicalALM"
     state["format_version"] = FORMAT_VERSION
     return state
+
+
+def dump_history(points: tuple[Point, ...]) -> Tensor:
+    """A level's history as a float64 tensor, one row per point: iteration, shift, violation, rates."""
+    if not points:
+        return torch.zeros(0, 3, dtype=torch.float64)
+    return torch.tensor([[p.iteration, p.shift, p.violation, *p.rates] for p in points], dtype=torch.float64)
+
+
+def load_history(saved: object, levels: int, iteration: int) -> tuple[tuple[Point, ...], ...]:
+    """The status rule's history from a state dict's ``history`` entry (none in format 1: the statuses start over).
+
+    Raises:
+        ValueError: the entry is malformed (wrong number of levels, non-finite values, iterations out of order).
+    """
+    if saved is None:
+        return ()
+    if not isinstance(saved, (list, tuple)) or len(saved) not in (0, levels):
+        raise ValueError(f"state dict 'history' is not one table per level ({levels})")
+    history = []
+    for t in saved:
+        if not isinstance(t, Tensor) or t.ndim != 2 or t.shape[1] < 3 or not bool(torch.isfinite(t).all()):
+            raise ValueError("state dict 'history' entry is malformed")
+        rows = t.tolist()
+        steps = [int(r[0]) for r in rows]
+        if steps != sorted(steps) or (steps and (steps[0] < 1 or steps[-1] > iteration)):
+            raise ValueError("state dict 'history' iterations are out of order or beyond outer_iteration")
+        history.append(tuple(Point(int(r[0]), tuple(r[3:]), r[1], r[2]) for r in rows))
+    return tuple(history)

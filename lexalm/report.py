@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import Tensor
@@ -26,7 +26,7 @@ from .functional import row_norms
 
 __all__ = ["BlockReport", "LevelReport", "Report", "RowStats", "assemble"]
 
-Status = Literal["feasible", "infeasible", "unknown"]
+Status = Literal["feasible", "infeasible", "not settled", "unknown"]
 
 
 @dataclass(frozen=True)
@@ -139,6 +139,10 @@ class LevelReport:
     priority: int
     blocks: tuple[BlockReport, ...]
     status: Status
+    shift_limit: float = math.nan
+    shift_limit_error: float = math.inf
+    violation_limit: float = math.nan
+    violation_limit_error: float = math.inf
 
     @property
     def violation_norm(self) -> float:
@@ -183,8 +187,8 @@ class Report:
         ...     ConstraintBlock("a", cones.Nonpositive(), shape=(2,), reduction="sum")])
         >>> alm.update_multipliers({"a": torch.tensor([1.0, -1.0])})
         >>> rep = alm.report()
-        >>> rep.levels[0].status, rep.block("a").violation_max
-        ('infeasible', 1.0)
+        >>> rep.levels[0].status, rep.block("a").violation_max  # one update: too early to tell
+        ('not settled', 1.0)
         >>> rep.to_dict()["level0/a/violation_norm"]
         1.0
     """
@@ -219,7 +223,10 @@ class Report:
                     out[f"level{lv.level}/{b.name}/{f}"] = float(getattr(b, f))
             out[f"level{lv.level}/violation_norm"] = lv.violation_norm
             out[f"level{lv.level}/shift_max"] = lv.shift_max
-            out[f"level{lv.level}/infeasible"] = float(lv.status == "infeasible")
+            out[f"level{lv.level}/shift_limit"] = lv.shift_limit
+            out[f"level{lv.level}/violation_limit"] = lv.violation_limit
+            for status in ("feasible", "infeasible", "not settled"):
+                out[f"level{lv.level}/{status.replace(' ', '_')}"] = float(lv.status == status)
         return out
 
     def __str__(self) -> str:
@@ -246,37 +253,50 @@ class Report:
         lines += [fmt.format(*r) for r in rows]
         lines.append("")
         for lv in self.levels:
-            if lv.status == "infeasible":
-                text = f"infeasible: violation {lv.violation_norm:.4g} being minimized (shift ≈ {lv.shift_norm:.4g})"
-            elif lv.status == "feasible":
-                text = f"feasible (max shift {lv.shift_max:.2e} <= tol {self.tol:g})"
-            else:
-                text = "unknown (no multiplier update yet)"
-            lines.append(f"level {lv.level} (priority {lv.priority}): {text}")
+            lines.append(f"level {lv.level} (priority {lv.priority}): {self._describe(lv)}")
         return "\n".join(lines)
+
+    def _describe(self, lv: LevelReport) -> str:
+        shift = f"{_num(lv.shift_limit)} ± {_num(lv.shift_limit_error)}"
+        if lv.status == "infeasible":
+            return (f"infeasible: violation {lv.violation_norm:.4g} being minimized (shift ≈ {lv.shift_norm:.4g}); "
+                    f"largest shift {_num(lv.shift_max)}, its limit {shift}")  # fmt: skip
+        if lv.status == "feasible":
+            return (f"feasible: largest violation {_num(lv.violation_max)}, its limit "
+                    f"{_num(lv.violation_limit)} ± {_num(lv.violation_limit_error)} (tol {self.tol:g})")  # fmt: skip
+        if lv.status == "not settled":
+            return (f"not settled: largest shift {_num(lv.shift_max)}, its limit {shift}, violation limit "
+                    f"{_num(lv.violation_limit)} ± {_num(lv.violation_limit_error)}: neither clearly above nor below "
+                    f"tol {self.tol:g} yet")  # fmt: skip
+        if self.outer_iteration == 0:
+            return "unknown (no multiplier update yet)"
+        if all(b.rows == 0 for b in lv.blocks):
+            return "unknown (no rows at the last update)"
+        return "unknown (its figures are not finite)"
+
+
+def _num(x: float) -> str:
+    return f"{x:.3g}" if 1e-3 <= abs(x) < 1e4 else "0" if x == 0 else f"{x:.2e}"
 
 
 def assemble(
     levels: Sequence[Sequence[BlockReport]],
-    given: Sequence[bool],
+    decisions: Sequence[tuple[str, Any, Any]],
     tol: float,
     outer_iteration: int,
     source: str,
     method: str = "HierarchicalALM",
 ) -> Report:
-    """A :class:`Report` from the blocks' reports per level, each level's status by the status rule.
+    """A :class:`Report` from the blocks' reports per level and each level's decision.
 
     Args:
         levels: Per level, highest priority first, its blocks' reports.
-        given: Per level, whether every block of it has figures (else its status is ``"unknown"``).
+        decisions: Per level, its status, limit shift and limit violation (:func:`lexalm.status.decide`).
         tol: The status rule's tolerance.
         outer_iteration, source, method: As in :class:`Report`.
     """
-    out = []
-    for k, (blocks, known) in enumerate(zip(levels, given)):
-        if not known:
-            status: Status = "unknown"
-        else:
-            status = "infeasible" if max(b.shift_max for b in blocks) > tol else "feasible"
-        out.append(LevelReport(k, blocks[0].priority, tuple(blocks), status))
+    out = [
+        LevelReport(k, blocks[0].priority, tuple(blocks), status, shift.value, shift.error, viol.value, viol.error)
+        for k, (blocks, (status, shift, viol)) in enumerate(zip(levels, decisions))
+    ]
     return Report(outer_iteration, tuple(out), tol, source, method)

@@ -24,6 +24,7 @@ __all__ = [
     "Geometric",
     "Harmonic",
     "Polynomial",
+    "Scaled",
     "Schedule",
     "ScheduleWarning",
     "check_hierarchy",
@@ -134,25 +135,44 @@ class Geometric:
             return math.inf
 
 
-def default_schedules(num_levels: int) -> list[Schedule]:
-    r"""The default penalty of each level, highest priority first.
+@dataclass(frozen=True)
+class Scaled:
+    r""":math:`\gamma_i = f\,s(i)`: another schedule times a constant factor.
 
-    One level: :math:`\gamma = 15`. With :math:`N \ge 2` levels, level
-    :math:`p < N-1` gets :math:`15\,(i+1)^{N-2-p}` and the lowest level
-    :math:`5/(i+1)`: the paper's schedule for two levels; for any ``N``, every
-    level has :math:`\sum\gamma=\infty` and a ratio :math:`1/(i+1)` to the
-    level above (:math:`1/(3(i+1))` between the two lowest).
+    Example:
+        >>> from lexalm.schedules import Harmonic, Scaled
+        >>> Scaled(Harmonic(5.0), 2.0)(4)
+        2.0
+    """
+
+    schedule: Schedule
+    factor: float
+
+    def __call__(self, i: int) -> float:
+        return self.factor * float(self.schedule(i))
+
+
+def default_schedules(num_levels: int) -> list[Schedule]:
+    r"""The default penalty of each level, highest priority first (before :func:`lexalm.weights.level_factors`).
+
+    One level: :math:`\gamma = 15`. With :math:`N \ge 2` levels, level :math:`p < N-1` gets
+    :math:`15\,(i+1)^{2(N-1-p)}` and the lowest level :math:`5/(i+1)`: every level has
+    :math:`\sum\gamma=\infty`; the ratio of the lowest level's penalty to the one above falls like
+    :math:`1/(3(i+1)^3)` and between higher levels like :math:`(i+1)^{-2}`, so that a feasible level above an
+    infeasible one keeps a violation of :math:`\nu/(3(i+1)^3)` after :math:`i` outer iterations, not the
+    :math:`\nu/(3(i+1))` of the paper's 15 | 5/(i+1). The theory page gives the measurements behind the
+    choice (and where it falls short).
 
     Example:
         >>> from lexalm.schedules import default_schedules
-        >>> [s(0) for s in default_schedules(3)]
-        [15.0, 15.0, 5.0]
+        >>> [s(0) for s in default_schedules(3)], [s(1) for s in default_schedules(3)]
+        ([15.0, 15.0, 5.0], [240.0, 60.0, 2.5])
     """
     if num_levels < 1:
         raise ValueError(f"need at least one level, got {num_levels}")
     if num_levels == 1:
         return [Constant(15.0)]
-    high: list[Schedule] = [Polynomial(15.0, num_levels - 2 - p) for p in range(num_levels - 1)]
+    high: list[Schedule] = [Polynomial(15.0, 2 * (num_levels - 1 - p)) for p in range(num_levels - 1)]
     return [*high, Harmonic(5.0)]
 
 

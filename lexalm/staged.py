@@ -40,10 +40,12 @@ from . import functional as F
 from ._checks import finite_real, positive_finite
 from .alm import HierarchicalALM, _own
 from .block import ConstraintBlock
+from .cones import row_norms
 from .multipliers import MultiplierTable
 from .report import RowStats
 from .residuals import Rows
 from .schedules import Constant
+from .status import Limit, Status, decide
 from .update import ChunkResult
 
 __all__ = ["StagedALM"]
@@ -232,6 +234,29 @@ class StagedALM(HierarchicalALM):
                 estimate.clear()
             self._stage += 1
             self._stage_ends.append(self.outer_iteration)
+
+    def _decisions(self) -> list[tuple[Status, Limit, Limit]]:
+        """A level whose stage has ended has its frozen shift: infeasible if it is above ``feasibility_tol`` by more
+        than what the shifted constraint still misses, feasible if below by as much; a level whose stage has not
+        ended is not settled."""
+        out = []
+        last = self._state.figures
+        for k, level in enumerate(self._levels):
+            if self.outer_iteration == 0 or not all(n in last for n in level) or all(last[n].rows == 0 for n in level):
+                out.append(decide((), self.feasibility_tol))
+                continue
+            figures = [last[n].floats() for n in level]
+            now = Limit(max(f[3] for f in figures), math.inf)
+            if k >= self._stage:
+                out.append(("not settled", now, Limit(max(f[1] for f in figures), math.inf)))
+                continue
+            frozen = max(float(row_norms(self._shifts[n].values).max()) if self._shifts[n].values is not None
+                         and self._shifts[n].values.numel() else 0.0 for n in level)  # fmt: skip
+            shift = Limit(frozen, abs(now.value - frozen))
+            status: Status = "infeasible" if shift.lower > self.feasibility_tol else (
+                "feasible" if shift.upper <= self.feasibility_tol else "not settled")  # fmt: skip
+            out.append((status, shift, shift))
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def _dump(self) -> dict[str, Any]:

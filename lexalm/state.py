@@ -10,24 +10,29 @@ from torch import Tensor
 
 from .block import ConstraintBlock
 from .report import RowStats
+from .status import Point
 
 __all__ = ["OuterState", "Penalties"]
 
 
 @dataclass(frozen=True)
 class OuterState:
-    """Where the outer loop stands (besides the multiplier tables, which their own objects hold).
+    r"""Where the outer loop stands (besides the multiplier tables, which their own objects hold).
 
     Attributes:
         iteration: The outer counter ``i``: how many outer updates were committed.
         figures: Per block, the report figures of the rows given at the last update.
+        history: Per level, its figures at past updates, as far as the status rule needs them
+            (:func:`lexalm.status.keep`).
     """
 
     iteration: int = 0
     figures: Mapping[str, RowStats] = field(default_factory=dict)
+    history: tuple[tuple[Point, ...], ...] = ()
 
     def to(self, device: torch.device | str) -> OuterState:
-        return OuterState(self.iteration, {n: s.to(device) for n, s in self.figures.items()})
+        figures = {n: s.to(device) for n, s in self.figures.items()}
+        return OuterState(self.iteration, figures, self.history)
 
 
 class Penalties:

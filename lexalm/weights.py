@@ -31,7 +31,7 @@ from collections.abc import Mapping, Sequence
 from .block import ConstraintBlock
 from .schedules import Schedule, penalty_at
 
-__all__ = ["inversions", "reference_rows", "row_weight", "table_rows", "term_scale"]
+__all__ = ["inversions", "level_factors", "level_rates", "reference_rows", "row_weight", "table_rows", "term_scale"]
 
 
 def table_rows(block: ConstraintBlock, shape: tuple[int, ...]) -> int:
@@ -61,6 +61,56 @@ def row_weight(block: ConstraintBlock, penalty: float, rows: int, reference: int
     if block.reduction == "sum":
         return penalty
     return penalty / max(reference if block.reduction == "uniform" else rows, 1)
+
+
+def level_factors(
+    levels: Sequence[Sequence[str]], blocks: Mapping[str, ConstraintBlock], rows: Mapping[str, int]
+) -> list[float]:
+    r"""The factor on each level's default penalty that keeps a row from outweighing a row of the level above.
+
+    With :math:`s_b` a row's weight per unit penalty (:func:`row_weight` at penalty 1), the top level gets
+    :math:`m_0 = 1` and each level below :math:`m_{p+1} = m_p\min(1, \min_{b\in p} s_b / \max_{b'\in p+1} s_{b'})`:
+    then a row's weight on a level over a row's weight on the level above is at most the ratio of their
+    schedules, whatever the blocks' row counts. Only lower levels are scaled, and only down: no block ever
+    weighs more than its own reduction gives it, so an optimizer and a learning rate that are stable for each
+    block alone stay stable. Under ``"mean"``, a level of 26 rows below a level of 201 gets 26/201 of its
+    schedule (its rows then weigh what a row above weighs, times the schedules' ratio).
+
+    Example:
+        >>> from lexalm import ConstraintBlock, cones
+        >>> from lexalm.weights import level_factors
+        >>> blocks = {"cap": ConstraintBlock("cap", cones.Nonpositive()), "floor": ConstraintBlock("floor",
+        ...           cones.Nonnegative(), priority=1)}
+        >>> [round(m, 4) for m in level_factors([["cap"], ["floor"]], blocks, {"cap": 201, "floor": 26})]
+        [1.0, 0.1294]
+    """
+    reference = max(1, *rows.values())
+    unit = {n: row_weight(blocks[n], 1.0, rows[n], reference) for level in levels for n in level}
+    out = [1.0] * len(levels)
+    for p in range(len(levels) - 1):
+        above, here = min(unit[n] for n in levels[p]), max(unit[n] for n in levels[p + 1])
+        out[p + 1] = out[p] * min(1.0, above / here if here > 0 else 1.0)
+    return out
+
+
+def level_rates(
+    levels: Sequence[Sequence[str]],
+    blocks: Mapping[str, ConstraintBlock],
+    penalties: Mapping[str, float],
+    rows: Mapping[str, int],
+) -> list[tuple[float, ...]]:
+    """Each level's rates (:mod:`lexalm.status`) in an inner loop with ``penalties``.
+
+    A level's rates: the ratio of a row's largest weight on the level below to a row's smallest weight on this one
+    (its lag behind the level below) and the same ratio from the level above (the lag of the level above, which
+    moves this one's residual), for the neighbours it has; none for a single level.
+    """
+    reference = max(1, *rows.values())
+    weights = [[row_weight(blocks[n], penalties[n], rows[n], reference) for n in level] for level in levels]
+    ratio = [max(weights[k + 1]) / min(weights[k]) for k in range(len(levels) - 1)]
+    return [
+        tuple(([ratio[k]] if k < len(ratio) else []) + ([ratio[k - 1]] if k > 0 else [])) for k in range(len(levels))
+    ]
 
 
 def inversions(

@@ -324,3 +324,32 @@ def reached(errors: Sequence[float], tol: float) -> int | None:
         return None
     above = [i for i, e in enumerate(errors) if e > tol]
     return above[-1] + 2 if above else 1
+
+
+def interval_run(T: float, outer: int, schedules=None, c: float | None = None, dtype=torch.float64):
+    """x <= 0 at priority 0 over x >= T at priority 1, objective (x - c)^2 / 2 (c = T/2 by default), sum form.
+
+    The inner problem is solved exactly: the augmented Lagrangian is a convex piecewise quadratic in x, so its
+    minimizer is the stationary point of one of its four pieces, the one of least value. Returns the ALM and its
+    report after every outer iteration.
+    """
+    c = T / 2 if c is None else c
+    x = torch.zeros(1, dtype=dtype, requires_grad=True)
+    pen = [None, None] if schedules is None else list(schedules)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("high", cones.Nonpositive(), priority=0, shape=(1,), reduction="sum", dtype=dtype, penalty=pen[0]),
+        ConstraintBlock("low", cones.Nonnegative(), priority=1, shape=(1,), reduction="sum", dtype=dtype, penalty=pen[1]),
+    ], check_schedules=False)  # fmt: skip
+    reports = []
+    for _ in range(outer):
+        g0, g1 = alm.penalty("high"), alm.penalty("low")
+        t0 = float(alm.multipliers("high")) / g0  # the high piece is active where x - lam0/g0 > 0
+        t1 = T + float(alm.multipliers("low")) / g1  # the low piece where x - T - lam1/g1 < 0
+
+        def value(v, g0=g0, g1=g1, t0=t0, t1=t1):
+            return 0.5 * (v - c) ** 2 + 0.5 * g0 * max(v - t0, 0) ** 2 + 0.5 * g1 * min(v - t1, 0) ** 2
+
+        xv = min(((c + a * g0 * t0 + b * g1 * t1) / (1 + a * g0 + b * g1) for a in (0, 1) for b in (0, 1)), key=value)
+        alm.update_multipliers({"high": torch.tensor([xv], dtype=dtype), "low": torch.tensor([xv - T], dtype=dtype)})
+        reports.append(alm.report())
+    return alm, reports

@@ -512,7 +512,8 @@ def test_default_penalties_per_level():
     assert [alm.penalty(n) for n in "bacd"] == [15.0, 15.0, 15.0, 5.0]
     for _ in range(3):
         alm.update_multipliers({n: torch.zeros(1) for n in "abcd"})
-    assert [alm.penalty(n) for n in "bacd"] == [60.0, 15.0, 15.0, 1.25]
+    # 15 (i+1)^4 | 15 (i+1)^2 | 5/(i+1) at i = 3 (one row each: no row factor)
+    assert [alm.penalty(n) for n in "bacd"] == [15.0 * 4**4, 15.0 * 4**2, 15.0 * 4**2, 1.25]
 
 
 # ---------------------------------------------------------------- reports

@@ -67,17 +67,16 @@ def test_two_level_curved_cases(case):
 
 
 @pytest.mark.parametrize("name, flat_answer", [("1", [7 / 6]), ("5", None)])
-def test_three_level_cases_decay_first_order_and_avoid_flat(name, flat_answer):
+def test_three_level_cases_decay_second_order_and_avoid_flat(name, flat_answer):
     case = CASE[name]
     if flat_answer is None:
         flat_answer, _ = lexicographic(np.array(case.c), qp_levels(case, flat=True), flat=True)
-    alm, xs = run_alm(case, None, 100)  # default schedules: ratio 1/(i+1) between successive levels
+    alm, xs = run_alm(case, None, 100)  # default schedules: ratio 1/(i+1)^2 between the two top levels
     e50, e100 = err(xs[49], case.answer), err(xs[99], case.answer)
-    slope = math.log(e100 / e50) / math.log(51 / 101)  # log-log slope against the ratio 1/(i+1)
-    assert 0.9 <= slope <= 1.1
-    assert e100 < 0.02
+    slope = math.log(e100 / e50) / math.log(51 / 101)  # log-log slope against 1/(i+1)
+    assert 1.9 <= slope <= 2.1
+    assert e100 < 2e-4
     assert err(xs[-1], flat_answer) > 10 * e100
-    alm.feasibility_tol = 0.05  # the top level's residual is still ~ratio*nu ~ 1e-2 here
     rep = alm.report()
     assert [lv.status for lv in rep] == ["feasible", "infeasible", "infeasible"]
     for lv, r in zip(rep.levels[1:], case.residuals[1:]):

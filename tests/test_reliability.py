@@ -21,10 +21,12 @@ F64 = torch.float64
 def two_level(dtype=F64, alm_class=HierarchicalALM, **kw):
     """x in R^2; level 0: x0 + x1 >= 2 (1 row), level 1: x <= 0 (2 rows); trained a few outer iterations."""
     x = torch.tensor([1.0, 2.0], dtype=dtype, requires_grad=True)
-    blocks = [
-        ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=dtype, reduction="sum"),
-        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=dtype, reduction="sum"),
-    ]
+    blocks = [  # the penalties lexalm 0.1.0 gave by default (the format-1 file was written with them)
+        ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=dtype, reduction="sum",
+                        penalty=schedules.Constant(15.0)),
+        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=dtype, reduction="sum",
+                        penalty=schedules.Harmonic(5.0)),
+    ]  # fmt: skip
     if alm_class is StagedALM:  # one stage per outer iteration, a penalty SGD at lr 0.02 can take
         blocks = [ConstraintBlock(b.name, b.cone, priority=b.priority, shape=b.shape, dtype=dtype) for b in blocks]
         kw = {"penalty": 10.0, "max_stage_iterations": 1, **kw}
@@ -45,12 +47,18 @@ def run(x, alm, outer=3, inner=20):
         alm.update_multipliers(residuals(x.detach()))
 
 
-def same_state(a, b):
+def same_state(a, b, statuses=True):
     assert a.outer_iteration == b.outer_iteration
     for blk in a.blocks:
         assert torch.equal(a.multipliers(blk.name), b.multipliers(blk.name))
         assert a.penalty(blk.name) == b.penalty(blk.name)
-    assert str(a.report()) == str(b.report())
+    if statuses:
+        assert str(a.report()) == str(b.report())
+    else:
+        da, db = a.report().to_dict(), b.report().to_dict()
+        assert da.keys() == db.keys()
+        for key in (k for k in da if k.count("/") == 2):  # the blocks' figures, not the levels' statuses
+            assert da[key] == pytest.approx(db[key], rel=1e-12), key
 
 
 # ---------------------------------------------------------------- 1. copies keep everything
@@ -126,7 +134,7 @@ def test_a_dense_chunk_beside_an_empty_indexed_one_is_written(order):
     with alm.outer_update() as u:
         for chunk in chunks if order == "empty-then-dense" else chunks[::-1]:
             u.add(chunk)
-    gamma = schedules.default_schedules(2)[1](0)  # 5: the lowest level's first penalty
+    gamma = 5.0  # the low block's first penalty
     assert alm.multipliers("low").tolist() == [-gamma * 1.0, -gamma * 2.0]  # -gamma * max(c, 0)
     assert alm.report().block("low").rows == 2
 
@@ -143,8 +151,8 @@ def test_an_indexed_chunk_after_a_dense_one_is_refused():
 def _variant(**changes):
     """The two-level problem's blocks with some changes, as a fresh HierarchicalALM."""
     base = dict(
-        high=dict(cone=cones.Nonnegative(), priority=0, shape=(1,), reduction="sum"),
-        low=dict(cone=cones.Nonpositive(), priority=1, shape=(2,), reduction="sum"),
+        high=dict(cone=cones.Nonnegative(), priority=0, shape=(1,), reduction="sum", penalty=schedules.Constant(15.0)),
+        low=dict(cone=cones.Nonpositive(), priority=1, shape=(2,), reduction="sum", penalty=schedules.Harmonic(5.0)),
     )
     for key, value in changes.items():
         name, field = key.split("__")
@@ -223,10 +231,10 @@ def test_format_version_1_checkpoints_still_load():
         loaded.load_state_dict(v1)
         with torch.no_grad():
             y.copy_(saved[name]["x"])
-        same_state(ours, loaded)
+        same_state(ours, loaded, statuses=False)  # format 1 has no status history: the rule starts over
         run(x, ours, outer=1)
         run(y, loaded, outer=1)
-        same_state(ours, loaded)
+        same_state(ours, loaded, statuses=False)
         assert torch.equal(x, y)
     v1 = saved["hierarchical"]["alm"]
     swapped = {**v1, "blocks": {"high": {**v1["blocks"]["high"], "priority": 5}, "low": v1["blocks"]["low"]}}

@@ -25,10 +25,10 @@ def test_defaults_follow_the_paper_and_generalize():
     (one,) = S.default_schedules(1)
     assert one(0) == one(100) == 15.0
     high, low = S.default_schedules(2)
-    assert [high(i) for i in range(3)] == [15.0] * 3 and [low(i) for i in range(3)] == [5.0, 2.5, 5 / 3]
+    assert [high(i) for i in range(3)] == [15.0, 60.0, 135.0] and [low(i) for i in range(3)] == [5.0, 2.5, 5 / 3]
     sch = S.default_schedules(4)
     for i in (0, 9, 99):
-        assert [s(i) for s in sch] == [15 * (i + 1) ** 2, 15 * (i + 1), 15.0, 5 / (i + 1)]
+        assert [s(i) for s in sch] == [15 * (i + 1) ** 6, 15 * (i + 1) ** 4, 15 * (i + 1) ** 2, 5 / (i + 1)]
     assert S.check_hierarchy([[("a", s)] for s in sch]) == []
 
 

@@ -120,7 +120,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a training parameter, e.g. --set inner=500")  # fmt: skip
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--no-progress", action="store_true", help="a log line per outer iteration instead of a bar")
+    ap.add_argument("--precision", choices=["fp32", "bf16"], default=None,
+                    help="the network precision (= --set precision=...; bf16: autocast)")  # fmt: skip
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -133,7 +135,9 @@ def main(argv: list[str] | None = None) -> dict:
         dist.init_process_group(backend, timeout=datetime.timedelta(minutes=30))
     rank = dist.get_rank() if world > 1 else 0
     cfg = preset(args.preset)
-    cfg = dataclasses.replace(cfg, train=override(cfg.train, args.set))
+    cfg = dataclasses.replace(
+        cfg, train=override(cfg.train, args.set + ([f"precision={args.precision}"] if args.precision else []))
+    )
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     with hold(out) if rank == 0 else contextlib.nullcontext():
@@ -179,7 +183,7 @@ def run(args: argparse.Namespace, cfg: Config, out: Path, world: int, rank: int)
     for method in args.methods:
         try:
             policy, alm, hist = train(method, data, cfg, args.seed, ckpt=out / f"ckpt-{method}-seed{args.seed}.pt",
-                                      resume=args.resume, progress=not args.no_progress)  # fmt: skip
+                                      resume=args.resume, progress=not args.no_progress, log=log)  # fmt: skip
         except ResumeError as err:
             raise SystemExit(str(err)) from None
         report = alm.report()  # the same on every rank

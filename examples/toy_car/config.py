@@ -16,6 +16,7 @@ from typing import Literal, get_args, get_type_hints
 PedSampling = Literal["in_batch", "stratified"]
 Schedule = Literal["paper", "polynomial", "polynomial2", "geometric", "staged"]  # see train.HIERARCHICAL_SCHEDULES
 FlatNormalization = Literal["per_row", "per_block"]
+Precision = Literal["fp32", "bf16"]
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ class TrainConfig:
     inner_lr_final: float = 0.1  # lr factor at the end of each inner loop (cosine from 1); see README
     schedule: Schedule = "paper"  # hierarchical penalties (B | A): see train.HIERARCHICAL_SCHEDULES
     flat_normalization: FlatNormalization = "per_row"  # "per_row": A and B rows weigh the same ("treated equally")
+    precision: Precision = "fp32"  # "bf16": the network under bfloat16 autocast (AMX on this CPU); the rest float32
 
     def __post_init__(self) -> None:
         for name, kind in get_type_hints(TrainConfig).items():

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,11 +61,17 @@ def mlp(hidden: tuple[int, ...]) -> nn.Sequential:
 
 
 class Policy(nn.Module):
-    """observation -> (a, tau): the MLP predicts standardized actions."""
+    """observation -> (a, tau): the MLP predicts standardized actions.
 
-    def __init__(self, hidden: tuple[int, ...], mean: torch.Tensor, std: torch.Tensor) -> None:
+    With ``bf16=True`` the network runs under bfloat16 autocast (matrix products on the CPU's AMX or a GPU's tensor
+    cores); its weights, its outputs and everything computed from them (the BC loss, the constraint residuals, the
+    multipliers) stay float32.
+    """
+
+    def __init__(self, hidden: tuple[int, ...], mean: torch.Tensor, std: torch.Tensor, bf16: bool = False) -> None:
         super().__init__()
         self.net = mlp(hidden)
+        self.bf16 = bf16
         self.register_buffer("mean", mean.clone())
         self.register_buffer("std", std.clone())
 
@@ -76,7 +84,9 @@ class Policy(nn.Module):
 
     def forward(self, obs: torch.Tensor, standardized: bool = False) -> torch.Tensor:
         """The action (or, with ``standardized=True``, the network's standardized output: what DDP wraps)."""
-        pred = self.net(obs)
+        with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            pred = self.net(obs)
+        pred = pred.float()
         return pred if standardized else self.unscale(pred)
 
     def act(self, td: TensorDict) -> TensorDict:
@@ -278,7 +288,7 @@ def start(method: str, data: Data, cfg: Config, seed: int, world: int) -> Run:
     tc = cfg.train
     torch.manual_seed(seed)
     act = data.td.get("action")
-    policy = Policy(tc.hidden, act.mean(0), act.std(0)).to(act.device)
+    policy = Policy(tc.hidden, act.mean(0), act.std(0), bf16=tc.precision == "bf16").to(act.device)
     # under torchrun: DDP averages the gradients, lexalm keeps the multipliers identical (lexalm.distributed)
     model = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
     opt = torch.optim.Adam(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -336,13 +346,14 @@ def train(
     ckpt: Path | None = None,
     resume: bool = False,
     progress: bool = True,
+    log: Callable[[str], None] | None = None,
 ) -> tuple[Policy, HierarchicalALM, list[dict]]:
     """Train one method; returns the policy, its HierarchicalALM and the report of every outer iteration.
 
     With ``ckpt``, a checkpoint is written there after every outer iteration; with ``resume`` too, training
     continues from it (:func:`read_checkpoint` says which checkpoints are refused).
     """
-    tc = cfg.train
+    tc, t0 = cfg.train, time.perf_counter()
     world = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
     rank = dist.get_rank() if world > 1 else 0
     run = start(method, data, cfg, seed, world)
@@ -366,8 +377,14 @@ def train(
         rep = alm.report().to_dict()
         rep["bc_mse_train"] = float(bc.detach())
         run.history.append(rep)
-        bar.set_postfix(outer=alm.outer_iteration, bc=f"{rep['bc_mse_train']:.3f}", **{
-            k.split("/")[1] + "_max": f"{v:.3f}" for k, v in rep.items() if k.endswith("violation_max")})  # fmt: skip
+        maxima = {k.split("/")[1] + "_max": f"{v:.3f}" for k, v in rep.items() if k.endswith("violation_max")}
+        bar.set_postfix(outer=alm.outer_iteration, bc=f"{rep['bc_mse_train']:.3f}", **maxima)
+        if not progress and rank == 0 and log is not None:  # one line per outer iteration instead of a bar
+            log(
+                f"{method}: outer {alm.outer_iteration}/{tc.outer}, bc {rep['bc_mse_train']:.3f}, "
+                + ", ".join(f"{k} {v}" for k, v in maxima.items())
+                + f" ({time.perf_counter() - t0:.0f} s)"
+            )
         if ckpt is not None and rank == 0:
             atomic_save(run.checkpoint(record), ckpt)
     bar.close()

@@ -1,0 +1,48 @@
+"""Priorities at the quickstart's budget with lexalm's defaults: the table of docs/source/theory.rst.
+
+``python benchmarks/practical.py [--seeds 0 1 2]``: every problem of ``tests/practical.py``, constant learning rate
+and a cosine within every inner loop, one row per problem, seed and loop: the largest violation of the levels above
+the lowest infeasible one (target <= 1e-3), the lowest infeasible level's shift against the exact one (target within
+10%), the final statuses and how often a status changed after outer iteration 10. About 7 s per run, one thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from practical import PROBLEMS, outcome, train
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    print("| problem | loop | seed | violation above (<= 1e-3) | shift error (<= 10%) | final statuses | "
+          "changes after i = 10 |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    start = time.perf_counter()
+    for name in args.problems:
+        for anneal in (False, True):
+            for seed in args.seeds:
+                problem = PROBLEMS[name]()
+                _, reports = train(problem, seed=seed, anneal=anneal)
+                o = outcome(problem, reports)
+                ok = "✓" if o["above"] <= 1e-3 else "✗"
+                ok_s = "✓" if abs(o["shift_error"]) <= 0.1 else "✗"
+                right = "" if o["right"] else " (wrong)"
+                print(f"| {name} | {'cosine' if anneal else 'constant'} | {seed} | {o['above']:.2e} {ok} | "
+                      f"{100 * o['shift_error']:+.1f}% {ok_s} | {', '.join(o['statuses'])}{right} | "
+                      f"{o['changes_after_10']} |", flush=True)  # fmt: skip
+    print(f"\n({time.perf_counter() - start:.0f} s, torch {torch.__version__}, 1 thread)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+r"""Whether a level is feasible, infeasible, or not settled yet: from the history of its figures, not one value.
+
+The theory says how a level's figures approach their limits. A feasible level above
+an infeasible one keeps a violation (and a closest-feasible shift estimate) of about
+:math:`\nu\,w_{\text{below},i}/w_{i}`, the ratio of a row's weight on the level below
+to a row's weight on this one, and the lag of the level above moves a level's residual
+in proportion to the ratio from above. Call those ratios the level's *rates*
+:math:`x_{k,i}` (they tend to 0). Over the last half of the run the report fits
+
+.. math:: y_i \approx y_\infty + \textstyle\sum_k b_k\,x_{k,i} + c\,x_{1,i}^2
+
+to the level's largest shift and largest violation (least squares), and takes
+:math:`y_\infty` as the limit, with an uncertainty of three standard errors of the
+fit (noisy inner solves widen it). Then
+
+- **infeasible**: the limit shift is above ``tol`` beyond its uncertainty;
+- **feasible**: the limit shift and the limit violation are both below ``tol``
+  beyond their uncertainties (the current violation may still be above it: it
+  falls with the rate), or the current violation and shift are below ``tol`` and so
+  is the limit shift's estimate (noisy inner solves: the figures are there already);
+- **not settled**: neither can be said yet (too few points, too noisy, or a limit
+  near ``tol``);
+- **unknown**: no figures (no update yet, no rows at the last one, or figures that
+  are not finite).
+
+This is a heuristic built on the theory's asymptotics, not a theorem: a level whose
+figures follow another law than :math:`y_\infty + b x_i` over the window can be
+misread; the limits and their uncertainties are printed beside the current values so
+that a reader can judge. When the rate stops changing (constant penalties on every
+level, or a single level) the fit degenerates to "has the value stopped changing", the
+uncertainty being the spread over the window. The pull of the objective, which fades
+like :math:`1/\sum_j\gamma_j` on the lowest level, is not modelled: over half a run it
+changes too little to extrapolate from, and on an infeasible level it is small beside
+the shift; a feasible lowest level reads feasible once its figures stop moving below
+``tol``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+__all__ = ["Limit", "Point", "Status", "decide", "keep", "limit"]
+
+Status = Literal["feasible", "infeasible", "not settled", "unknown"]
+
+SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
+MIN_POINTS = 3
+
+
+@dataclass(frozen=True)
+class Point:
+    r"""One level's figures at one outer update.
+
+    Attributes:
+        iteration: The outer iteration the update ended (1 for the first update).
+        rates: The level's rates :math:`x_i` in the inner loop that produced the figures: the ratio of row weights
+            to the level above and to the level below (where there is one), and for the lowest level
+            :math:`1/\sum_j w_j`.
+        shift: The level's largest shift estimate over the rows given.
+        violation: The level's largest violation over the rows given.
+    """
+
+    iteration: int
+    rates: tuple[float, ...]
+    shift: float
+    violation: float
+
+
+@dataclass(frozen=True)
+class Limit:
+    """A fitted limit and its uncertainty (``inf``: not determined)."""
+
+    value: float
+    error: float
+
+    @property
+    def upper(self) -> float:
+        return self.value + self.error
+
+    @property
+    def lower(self) -> float:
+        return self.value - self.error
+
+
+def limit(rates: Sequence[Sequence[float]], y: Sequence[float]) -> Limit:
+    r"""The limit of ``y`` as every rate tends to 0: least squares :math:`y \approx a + \sum_k b_k x_k + c\,x_1^2`.
+
+    Columns that the points cannot tell apart from others (rates proportional to each other) are dropped by the
+    pseudo-inverse; the quadratic term of the first rate comes in from two points of slack on. Never below 0.
+    When no rate changes over the points, the limit is the last value and its uncertainty the points' spread
+    (has the value stopped changing?).
+
+    Example:
+        >>> from lexalm.status import limit
+        >>> lim = limit([[1.0], [0.5], [0.25]], [3.0, 2.0, 1.5])   # y = 1 + 2x exactly
+        >>> round(lim.value, 9), round(lim.error, 9)
+        (1.0, 0.0)
+    """
+    n = len(y)
+    if n < MIN_POINTS:
+        return Limit(max(y[-1], 0.0) if n else math.nan, math.inf)
+    x = torch.tensor([list(r) for r in rates], dtype=torch.float64)
+    scale = x.abs().amax(dim=0).clamp_min(1e-300)
+    u = x / scale  # well-scaled columns in [0, 1]
+    moving = (u.amax(dim=0) - u.amin(dim=0)) > 1e-9
+    if not bool(moving.any()):
+        return Limit(max(y[-1], 0.0), max(abs(yi - y[-1]) for yi in y))
+    u = u[:, moving]
+    columns = [torch.ones(n, dtype=torch.float64), *u.T]
+    if n >= len(columns) + 3:
+        columns.append(u[:, 0] ** 2)
+    A = torch.stack(columns, dim=1)
+    yt = torch.tensor(list(y), dtype=torch.float64)
+    gram = torch.linalg.pinv(A.T @ A, rtol=1e-10, hermitian=True)
+    coef = gram @ (A.T @ yt)
+    rank = int(torch.linalg.matrix_rank(A, rtol=1e-10))
+    resid = float((yt - A @ coef).square().sum())
+    sigma2 = resid / (n - rank) if n > rank else math.inf
+    se = math.sqrt(max(sigma2 * float(gram[0, 0]), 0.0))
+    floor = 1e-12 * max(abs(v) for v in y)  # rounding: exact fits stay exact
+    return Limit(max(float(coef[0]), 0.0), SPREAD * se + floor)
+
+
+def window(points: Sequence[Point]) -> Sequence[Point]:
+    """The points the fit uses: those of the last half of the run (at least the last :data:`MIN_POINTS`)."""
+    if not points:
+        return points
+    last = points[-1].iteration
+    half = [p for p in points if p.iteration >= last / 2]
+    return half if len(half) >= MIN_POINTS else points[-MIN_POINTS:]
+
+
+def keep(points: Sequence[Point]) -> tuple[Point, ...]:
+    """The points worth keeping for later fits: the last half of the run, thinned to at most about 72.
+
+    Later windows start later, so earlier points are never needed again. Inside, the last 8 points are kept and
+    the others at multiples of a power-of-two step that grows with the run (a point kept at one step stays kept
+    at the next), so a run of any length holds a bounded history.
+    """
+    if not points:
+        return ()
+    last = points[-1].iteration
+    step = 1 << max(0, int(math.log2(max(last / 64, 1))))
+    kept = [p for p in points if p.iteration >= last / 2 and (p.iteration % step == 0 or p.iteration > last - 8)]
+    return tuple(kept)
+
+
+def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
+    """A level's status, limit shift and limit violation from its history (the newest point last).
+
+    Example:
+        >>> from lexalm.status import Point, decide
+        >>> rates = [(1 / (3 * (i + 1)),) for i in range(6)]
+        >>> feasible = [Point(i + 1, r, 2 * r[0], 2 * r[0]) for i, r in enumerate(rates)]   # -> 0
+        >>> decide(feasible, 1e-3)[0]
+        'feasible'
+        >>> infeasible = [Point(i + 1, r, 2.0 - r[0], 2.0 - r[0]) for i, r in enumerate(rates)]   # -> 2
+        >>> status, shift, _ = decide(infeasible, 1e-3)
+        >>> status, round(shift.value, 9)
+        ('infeasible', 2.0)
+    """
+    nan = Limit(math.nan, math.inf)
+    if not points:
+        return "unknown", nan, nan
+    last = points[-1]
+    if not (math.isfinite(last.shift) and math.isfinite(last.violation)):
+        return "unknown", nan, nan
+    use = window(points)
+    x = [p.rates for p in use]
+    shift = limit(x, [p.shift for p in use])
+    violation = limit(x, [p.violation for p in use])
+    if shift.lower > tol:
+        return "infeasible", shift, violation
+    settled_here = last.violation <= tol and last.shift <= tol and shift.value <= tol  # already there
+    settling = shift.upper <= tol and violation.upper <= tol  # still above tol, falling to below it
+    if settled_here or settling:
+        return "feasible", shift, violation
+    return "not settled", shift, violation

@@ -1,0 +1,115 @@
+"""The report's status rule: feasible, infeasible, not settled or unknown, from the history of each level's figures.
+
+Against exact answers: every reference case (its levels' optimal violations say which are feasible) and the
+two-interval problem, with exact inner solves and the default schedules; hand-made series for the fit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from problems import CASES, inner_solve, interval_run, make_alm, residuals, soc_ball_case
+
+from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm.status import Point, decide, keep, limit
+
+pytestmark = pytest.mark.convergence
+
+
+def first_correct(statuses: list[str], truth: str) -> int | None:
+    """The first outer iteration (1-based) from which every status is the truth; None if the last is wrong."""
+    wrong = [i for i, s in enumerate(statuses) if s != truth]
+    if not wrong:
+        return 1
+    return wrong[-1] + 2 if wrong[-1] + 1 < len(statuses) else None
+
+
+def test_limit_of_exact_series_and_of_a_constant_rate():
+    xs = [1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125]
+    assert limit([[x] for x in xs], [2 + x - 3 * x * x for x in xs]).value == pytest.approx(2.0, abs=1e-12)
+    two = limit([[x, 1 / (i + 2)] for i, x in enumerate(xs)], [1 + 2 * x - 1 / (i + 2) for i, x in enumerate(xs)])
+    assert two.value == pytest.approx(1.0, abs=1e-9)  # two rates
+    same = limit([[x, 3 * x] for x in xs], [0.5 + x for x in xs])  # proportional rates: one is dropped
+    assert same.value == pytest.approx(0.5, abs=1e-9)
+    flat = limit([[0.1]] * 4, [1.0, 1.0, 1.0, 1.0])  # the rate does not change: the value has stopped changing
+    assert flat.value == 1.0 and flat.error == 0.0
+    moving = limit([[0.1]] * 4, [1.0, 0.9, 0.8, 0.7])
+    assert moving.error == pytest.approx(0.3)
+    assert limit([[1.0], [0.5]], [1.0, 0.5]).error == math.inf  # two points: not determined
+
+
+def test_decide_reads_the_three_regimes():
+    rates = [1 / (3 * (i + 1) ** 2) for i in range(12)]
+    to_zero = [Point(i + 1, (r,), 50 * r, 50 * r) for i, r in enumerate(rates)]
+    assert decide(to_zero, 1e-3)[0] == "feasible"  # the current violation 0.1 is far above tol, its limit is 0
+    to_two = [Point(i + 1, (r,), 2 - r, 2 - r) for i, r in enumerate(rates)]
+    status, shift, _ = decide(to_two, 1e-3)
+    assert status == "infeasible" and shift.value == pytest.approx(2.0, abs=1e-9)
+    g = torch.Generator().manual_seed(0)
+    noisy = [Point(i + 1, (r,), 1e-3 * (1 + float(torch.randn((), generator=g))), 1e-3) for i, r in enumerate(rates)]
+    assert decide(noisy, 1e-3)[0] == "not settled"  # a limit at the tolerance, with noise of its size
+    assert decide([], 1e-3)[0] == "unknown"
+    assert decide([*to_zero[:-1], Point(12, (rates[-1],), math.nan, 0.0)], 1e-3)[0] == "unknown"
+
+
+def test_the_history_kept_is_bounded_and_covers_the_last_half():
+    points: tuple[Point, ...] = ()
+    for i in range(1, 100_001):
+        points = keep((*points, Point(i, (1 / i,), 1.0, 1.0)))
+        assert len(points) <= 80
+    assert points[0].iteration >= 50_000 and points[-1].iteration == 100_000
+
+
+@pytest.mark.parametrize("case", [*CASES, soc_ball_case()], ids=lambda c: c.name)
+def test_reference_cases_with_exact_inner_solves_read_right_from_iteration_10(case):
+    x = torch.tensor(case.c, dtype=torch.float64).requires_grad_(True)
+    alm = make_alm(case, x, None)  # the default schedules
+    statuses = []
+    for _ in range(40):
+        inner_solve(alm, case, x)
+        alm.update_multipliers(residuals(case, x.detach()))
+        statuses.append([lv.status for lv in alm.report().levels])
+    truth = ["feasible" if r == 0 else "infeasible" for r in case.residuals]
+    for k, want in enumerate(truth):
+        first = first_correct([s[k] for s in statuses], want)
+        assert first is not None and first <= 10, (k, want, [s[k] for s in statuses])
+    limits = alm.report().levels
+    for k, want in enumerate(case.residuals):  # the limit shift of an infeasible level is its optimal violation
+        if want > 0 and len([b for b in case.blocks if b.level == k]) == 1 and case.blocks[0].cone.event_ndim == 0:
+            assert limits[k].shift_limit == pytest.approx(max(_max_row(case, k), 0), rel=0.05)
+
+
+def _max_row(case, k):
+    """The largest per-row optimal violation of level k at the answer (one block, elementwise cone)."""
+    (blk,) = [b for b in case.blocks if b.level == k]
+    c = blk.fn(torch.tensor(case.answer, dtype=torch.float64))
+    return float(blk.cone.violation(c.reshape(-1)).max())
+
+
+@pytest.mark.parametrize("T", [1.0, 100.0])
+def test_the_two_interval_problem_reads_right_from_iteration_10(T):
+    """x <= 0 over x >= T: level 0 feasible (its violation is still ~T/(3(i+1)^2) at i = 10), level 1 infeasible
+    by T. The old rule (largest shift > tol) called level 0 infeasible until i = 334 (T = 1) and i ~ 33,000
+    (T = 100) with the paper's schedule."""
+    _, reports = interval_run(T, 40)
+    for k, want in enumerate(["feasible", "infeasible"]):
+        first = first_correct([r.levels[k].status for r in reports], want)
+        assert first is not None and first <= 10, [r.levels[k].status for r in reports]
+    assert reports[-1].levels[1].shift_limit == pytest.approx(T, rel=1e-3)
+
+
+def test_unknown_before_any_update_and_for_a_level_given_no_rows():
+    x = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("a", cones.Nonpositive(), priority=0, shape=(3,)),
+        ConstraintBlock("b", cones.Nonpositive(), priority=1, shape=(3,))])  # fmt: skip
+    assert [lv.status for lv in alm.report()] == ["unknown", "unknown"]
+    assert "no multiplier update yet" in str(alm.report())
+    empty = (torch.zeros(0), torch.zeros(0, dtype=torch.long))
+    for _ in range(5):
+        alm.update_multipliers({"a": torch.ones(3), "b": empty})
+    rep = alm.report()
+    assert rep.levels[1].status == "unknown" and "no rows at the last update" in str(rep)
+    assert rep.levels[0].status == "infeasible"  # a constant violation of 1 that the update cannot move
