@@ -13,11 +13,13 @@ to the level's largest shift and largest violation (least squares), and takes
 :math:`y_\infty` as the limit, with an uncertainty of three standard errors of the
 fit (noisy inner solves widen it). Then
 
-- **infeasible**: the limit shift is above ``tol`` beyond its uncertainty;
+- **infeasible**: the limit shift is above ``tol`` beyond its uncertainty, and so is
+  the median of the shifts over the window;
 - **feasible**: the limit shift and the limit violation are both below ``tol``
   beyond their uncertainties (the current violation may still be above it: it
-  falls with the rate), or the current violation and shift are below ``tol`` and so
-  is the limit shift's estimate (noisy inner solves: the figures are there already);
+  falls with the rate), or the medians of the shifts and violations over the window
+  are below ``tol`` and the limit shift is not above it beyond its uncertainty
+  (noisy inner solves, whose spikes the medians ignore: the figures are there already);
 - **not settled**: neither can be said yet (too few points, too noisy, or a limit
   near ``tol``);
 - **unknown**: no figures (no update yet, no rows at the last one, or figures that
@@ -38,6 +40,7 @@ the shift; a feasible lowest level reads feasible once its figures stop moving b
 from __future__ import annotations
 
 import math
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -174,10 +177,12 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
     x = [p.rates for p in use]
     shift = limit(x, [p.shift for p in use])
     violation = limit(x, [p.violation for p in use])
-    if shift.lower > tol:
+    recent_shift = statistics.median(p.shift for p in use)  # robust to the spikes of stochastic inner solves
+    recent_violation = statistics.median(p.violation for p in use)
+    if shift.lower > tol and recent_shift > tol:
         return "infeasible", shift, violation
-    settled_here = last.violation <= tol and last.shift <= tol and shift.value <= tol  # already there
-    settling = shift.upper <= tol and violation.upper <= tol  # still above tol, falling to below it
-    if settled_here or settling:
+    settling = shift.upper <= tol and violation.upper <= tol  # above tol now, the fit says it falls below
+    there = recent_shift <= tol and recent_violation <= tol and shift.lower <= tol  # below tol already
+    if settling or there:
         return "feasible", shift, violation
     return "not settled", shift, violation

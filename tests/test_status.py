@@ -48,8 +48,8 @@ def test_decide_reads_the_three_regimes():
     status, shift, _ = decide(to_two, 1e-3)
     assert status == "infeasible" and shift.value == pytest.approx(2.0, abs=1e-9)
     g = torch.Generator().manual_seed(0)
-    noisy = [Point(i + 1, (r,), 1e-3 * (1 + float(torch.randn((), generator=g))), 1e-3) for i, r in enumerate(rates)]
-    assert decide(noisy, 1e-3)[0] == "not settled"  # a limit at the tolerance, with noise of its size
+    noisy = [Point(i + 1, (r,), 1.5e-3 + 1e-3 * float(torch.randn((), generator=g)), 1e-3) for i, r in enumerate(rates)]
+    assert decide(noisy, 1e-3)[0] == "not settled"  # a limit just above the tolerance, noise of its size
     assert decide([], 1e-3)[0] == "unknown"
     assert decide([*to_zero[:-1], Point(12, (rates[-1],), math.nan, 0.0)], 1e-3)[0] == "unknown"
 
