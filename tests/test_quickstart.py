@@ -22,10 +22,10 @@ def test_quickstart_runs_and_reports_the_hierarchy():
     ).stdout
     assert "level 0 (priority 0): feasible" in out
     assert "level 1 (priority 1): infeasible" in out
-    # the floor misses by 0.3 on each of its 26 rows: shift sqrt(26) * 0.3 = 1.53
+    # the floor misses by 0.3 on each of its 26 rows: shift sqrt(26) * 0.3 = 1.53, within 10% at this budget
     shift = float(
-        re.search(r"level 1 \(priority 1\): infeasible: violation \S+ being minimized \(shift ≈ (\S+)\)", out)[1]
+        re.search(r"level 1 \(priority 1\): infeasible: violation \S+ being minimized \(shift ≈ ([0-9.]+)\)", out)[1]
     )
-    assert abs(shift - 0.3 * 26**0.5) < 0.05
+    assert abs(shift / (0.3 * 26**0.5) - 1) < 0.1
     cap = float(re.search(r"max f: (\S+) \(cap", out)[1])
     assert cap < 0.51

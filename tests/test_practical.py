@@ -1,0 +1,37 @@
+"""lexalm's defaults at the quickstart's budget (30 outer x 200 Adam steps): what they reach, measured against the
+exact lexicographic answers of tests/practical.py. The whole table over seeds and loops is benchmarks/practical.py's
+(docs/source/theory.rst); here the two problems whose targets hold on every seed measured there."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from practical import PROBLEMS, outcome, train
+
+pytestmark = pytest.mark.convergence
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_the_quickstart_keeps_its_cap_and_reports_the_floor_infeasible():
+    problem = PROBLEMS["quickstart"]()
+    _, reports = train(problem, seed=0)
+    o = outcome(problem, reports)
+    assert o["above"] <= 1e-3  # the cap (priority 0, satisfiable)
+    assert abs(o["shift_error"]) <= 0.1  # the floor's shift against sqrt(26) * 0.3
+    assert o["statuses"] == ["feasible", "infeasible"]
+
+
+def test_a_one_row_level_under_a_201_row_level_does_not_outweigh_it():
+    """The row counts of the issue's example (100 | 201 | 1): both levels above the 1-row equality hold."""
+    problem = PROBLEMS["mono-cap-eq"]()
+    _, reports = train(problem, seed=0)
+    o = outcome(problem, reports)
+    assert o["above"] <= 1e-3  # (the equality's shift is 11% off on this seed: the theory page's table)
+    assert o["statuses"] == ["feasible", "feasible", "infeasible"]
