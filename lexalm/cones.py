@@ -22,6 +22,7 @@ cone), set :attr:`~ConvexSet.event_ndim`, and override
 
 from __future__ import annotations
 
+import contextlib
 import math
 from abc import ABC, abstractmethod
 
@@ -69,6 +70,10 @@ class ConvexSet(ABC):
         trailing dims, so a row may hold several copies of the set.
         """
         return row_norms(self.displacement(c))
+
+    def indexable(self, shape: tuple[int, ...]) -> bool:
+        """Whether rows of a residual of ``shape`` may be given by index (False: the set differs from row to row)."""
+        return True
 
     def check_shape(self, shape: tuple[int, ...]) -> None:
         """Raise ``ValueError`` if the set cannot act on a residual of ``shape``.
@@ -198,8 +203,10 @@ class Box(ConvexSet):
     r"""The box :math:`\{c : l \le c \le u\}`, elementwise; a set, not a cone (it has no polar).
 
     Args:
-        lower: Scalar or tensor broadcastable to the row's trailing shape
-            (``-inf`` for no bound).
+        lower: Scalar, tensor broadcastable to a row's shape (the same bounds for
+            every row), or tensor of the full residual's shape (one bound per row:
+            a batch of problems; then the full residual must be given, not rows by
+            index). ``-inf`` for no bound.
         upper: Likewise (``+inf`` for no bound).
 
     Example:
@@ -230,22 +237,34 @@ class Box(ConvexSet):
             return z.clamp(min=lo, max=up)
         lo_t = torch.as_tensor(lo, dtype=z.dtype, device=z.device)
         up_t = torch.as_tensor(up, dtype=z.dtype, device=z.device)
+        for b in (lo_t, up_t):
+            if b.ndim == z.ndim and b.ndim > 0 and b.shape[0] not in (1, z.shape[0]):
+                raise ValueError(
+                    f"Box bounds of shape {tuple(b.shape)} are per row of a {b.shape[0]}-row residual, but "
+                    f"{z.shape[0]} rows were given: give the block's full residual, not rows by index (or subtract "
+                    "the bounds from the residual and use scalar bounds)"
+                )
         return torch.minimum(torch.maximum(z, lo_t), up_t)
 
+    def indexable(self, shape: tuple[int, ...]) -> bool:
+        """False with bounds per row (a bound of the residual's full shape): rows by index would lose their boxes."""
+        return not any(isinstance(b, Tensor) and b.ndim == len(shape) and b.ndim > 0 and b.shape[0] > 1
+                       for b in (self.lower, self.upper))  # fmt: skip
+
     def check_shape(self, shape: tuple[int, ...]) -> None:
-        # Bounds broadcast against one row: the trailing shape shape[1:] of a
-        # row-indexed residual (any residual with ndim >= 1), or () for a scalar.
-        row = tuple(shape[1:])
+        # Bounds broadcast against one row (the trailing shape shape[1:] of a row-indexed residual, or () for a
+        # scalar), or against the whole residual: one bound per row (then only the full residual can be given).
+        row, full = tuple(shape[1:]), tuple(shape)
         for name, b in (("lower", self.lower), ("upper", self.upper)):
             if isinstance(b, Tensor):
-                try:
-                    fits = torch.broadcast_shapes(b.shape, row) == row
-                except RuntimeError:
-                    fits = False
+                fits = False
+                for target in (row, full):
+                    with contextlib.suppress(RuntimeError):
+                        fits = fits or torch.broadcast_shapes(b.shape, target) == target
                 if not fits:
                     raise ValueError(
-                        f"Box {name} bound of shape {tuple(b.shape)} does not broadcast to "
-                        f"a row of the residual (row shape {row}, residual shape {tuple(shape)})"
+                        f"Box {name} bound of shape {tuple(b.shape)} does not broadcast to a row of the residual "
+                        f"(row shape {row}) nor to the residual (shape {full})"
                     )
 
     def __repr__(self) -> str:

@@ -96,6 +96,10 @@ def parse(block: ConstraintBlock, shape: tuple[int, ...] | None, value: object, 
             raise ValueError(
                 f"{where}: shape {shape} has no row dim for {block.cone!r}; give the full residual, not (rows, index)"
             )
+        if not block.cone.indexable(shape):
+            raise ValueError(
+                f"{where}: {block.cone!r} differs from row to row: give the full residual, not rows by index"
+            )
         if not isinstance(index, Tensor) or index.dtype != torch.long or index.ndim != 1:
             raise TypeError(f"{where}: index must be a 1-D int64 (torch.long) tensor, got {_describe(index)}")
         if index.device != device:

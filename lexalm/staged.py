@@ -28,8 +28,9 @@ price of an :math:`O(\omega/w)` error in the shifts.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -43,9 +44,10 @@ from .block import ConstraintBlock
 from .cones import row_norms
 from .multipliers import MultiplierTable
 from .report import RowStats
-from .residuals import Rows
+from .residuals import Rows, table_shape
 from .schedules import Constant
 from .status import Limit, Status, decide
+from .stopping import grad_sq_norm
 from .update import ChunkResult
 
 __all__ = ["StagedALM"]
@@ -67,12 +69,23 @@ class StagedALM(HierarchicalALM):
             The ALM's linear rate on a stage is about :math:`w/(w+\gamma)`.
         objective_weight: :math:`\omega`, the objective's weight during stages
             ``0..N-1`` (1 in the last stage).
-        tol: A stage ends when its shift estimate changed by at most ``tol`` (max
-            abs over rows) since the last outer update and the shifted constraints
-            above it are within ``tol``.
+        tol: A stage ends on evidence that its shift has settled: every row of its
+            blocks was given during the stage, the shift estimate changed by at most
+            ``tol`` (max abs over rows) since the last outer update, the shifted
+            constraints above it are within ``tol``, and the inner solve
+            ended at a stationary point (see ``grad_tol``). An update that gives the
+            stage's blocks no rows is no evidence.
+        grad_tol: The inner solve's stationarity: at the outer update the gradient
+            norm of the parameters' last Lagrangian is at most ``grad_tol``, or at
+            most 1e-3 of the largest seen in the stage. A stalled solver (an
+            estimate that stops changing because the iterate stopped moving) does
+            not pass; without gradients (zeroed after the last step) a stage ends
+            only by ``max_stage_iterations``, and a warning says so.
         max_stage_iterations: End a stage after this many outer iterations
-            whatever ``tol`` says: an int, or one per level (for inexact inner
-            solves, which never settle to ``tol``).
+            whatever the evidence: an int, or one per level (for inexact inner
+            solves, which never settle to ``tol``). A level whose stage ended so
+            reads "not settled" in the report, with the estimate's last change and
+            the gradient's ratio, which say how far from settled it was.
         **kwargs: As for :class:`~lexalm.HierarchicalALM` (``device``,
             ``multipliers``, ``feasibility_tol``, ``check_values``).
 
@@ -111,6 +124,7 @@ class StagedALM(HierarchicalALM):
         distance_weight: float = 1.0,
         objective_weight: float = 0.0,
         tol: float = 1e-9,
+        grad_tol: float = 1e-6,
         max_stage_iterations: int | Sequence[int] | None = None,
         **kwargs: Any,
     ) -> None:
@@ -127,6 +141,7 @@ class StagedALM(HierarchicalALM):
         if self.objective_weight < 0:
             raise ValueError(f"objective_weight must be finite and >= 0, got {objective_weight!r}")
         self.tol = positive_finite(tol, "tol")
+        self.grad_tol = positive_finite(grad_tol, "grad_tol")
         super().__init__(
             optimizer,
             [replace(b, penalty=constant) if isinstance(b, ConstraintBlock) else b for b in blocks],
@@ -150,6 +165,8 @@ class StagedALM(HierarchicalALM):
         self._caps: list[int | None] = caps
         self._stage = 0
         self._stage_ends: list[int] = []
+        self._progress = _Progress()  # the evidence gathered in the current stage
+        self._capped: dict[int, tuple[float, float]] = {}  # level -> (last change, gradient ratio) at a cap's end
         self._shifts = {b.name: MultiplierTable(b, self._device, "shifts") for b in self.blocks}  # frozen shifts ŝ
         self._estimates = {b.name: MultiplierTable(b, self._device, "estimates") for b in self.blocks}  # the stage's
 
@@ -214,7 +231,7 @@ class StagedALM(HierarchicalALM):
             return ChunkResult(rows.index, lam, RowStats.of(violation, violation))
 
     def _advance(self, results: Mapping[str, list[ChunkResult]]) -> None:
-        """Keep the stage's estimates; end the stage when every gap is within ``tol`` or its cap is reached."""
+        """Keep the stage's estimates and evidence; end the stage on the evidence of ``tol`` or on its cap."""
         for name, chunks in results.items():
             for chunk in chunks:
                 if chunk.estimate is not None:
@@ -223,17 +240,41 @@ class StagedALM(HierarchicalALM):
                     table.write(chunk.index, chunk.estimate)
         if self._stage == len(self._levels):
             return
-        worst = max((c.gap for chunks in results.values() for c in chunks if c.gap is not None), default=0.0)
+        level = self._levels[self._stage]
+        given = self._progress.see({n: [c.index for c in results[n] if c.multipliers.numel()] for n in level},
+                                   {n: table_shape(self._blocks[n], self._tables[n].shape) for n in level})  # fmt: skip
+        worst = max((c.gap for chunks in results.values() for c in chunks if c.gap is not None), default=math.inf)
+        grad = self._gradient()
+        evidence = self._progress.record(worst <= self.tol and given, grad, self.grad_tol)
         cap = self._caps[self._stage]
-        ran = self.outer_iteration - self._stage_start()
-        if worst <= self.tol or (cap is not None and ran >= cap):
-            for name in self._levels[self._stage]:
+        capped = cap is not None and self.outer_iteration - self._stage_start() >= cap
+        if evidence or capped:
+            if not evidence:
+                self._capped[self._stage] = (worst, self._progress.ratio())
+            for name in level:
                 estimate = self._estimates[name]
                 self._shifts[name].allocate(estimate.shape)  # type: ignore[arg-type]
                 self._shifts[name].write(None, estimate.external().clone())
                 estimate.clear()
             self._stage += 1
             self._stage_ends.append(self.outer_iteration)
+            self._progress = _Progress()
+
+    def _gradient(self) -> float | None:
+        """The norm of the parameters' gradients now (those of the last inner step's Lagrangian), or None."""
+        params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
+        if not params:
+            if not self._progress.warned:
+                warnings.warn(
+                    "StagedALM: the parameters have no gradients at this outer update (zeroed after the last step?);"
+                    " without them a stage cannot tell a settled shift from a stalled solver, and ends only by "
+                    "max_stage_iterations",
+                    RuntimeWarning,
+                    stacklevel=5,
+                )
+                self._progress.warned = True
+            return None
+        return math.sqrt(float(grad_sq_norm(params)))
 
     def _decisions(self) -> list[tuple[Status, Limit, Limit]]:
         """A level whose stage has ended has its frozen shift: infeasible if it is above ``feasibility_tol`` by more
@@ -252,6 +293,9 @@ class StagedALM(HierarchicalALM):
                 continue
             frozen = max(float(row_norms(self._shifts[n].values).max()) if self._shifts[n].values is not None
                          and self._shifts[n].values.numel() else 0.0 for n in level)  # fmt: skip
+            if k in self._capped:  # frozen on the cap: how far it is from settled is not known
+                out.append(("not settled", Limit(frozen, math.inf), Limit(frozen, math.inf)))
+                continue
             shift = Limit(frozen, abs(now.value - frozen))
             status: Status = "infeasible" if shift.lower > self.feasibility_tol else (
                 "feasible" if shift.upper <= self.feasibility_tol else "not settled")  # fmt: skip
@@ -267,7 +311,10 @@ class StagedALM(HierarchicalALM):
             "stage_ends": list(self._stage_ends),
             "shifts": {n: t.dump() for n, t in self._shifts.items()},
             "estimates": {n: t.dump() for n, t in self._estimates.items()},
-        }
+            "evidence": {"calm": self._progress.calm, "grad": self._progress.grad, "grad_max": self._progress.grad_max,
+                         "seen": {n: m.clone() for n, m in self._progress.seen.items()}},
+            "capped": {str(k): list(v) for k, v in self._capped.items()},
+        }  # fmt: skip
         return state
 
     def _load(self, state_dict: Mapping[str, Any]) -> None:
@@ -297,11 +344,62 @@ class StagedALM(HierarchicalALM):
             if set(saved) != set(tables):
                 raise ValueError(f"state dict {key} are for blocks {sorted(saved)}, this StagedALM's: {sorted(tables)}")
             checked[key] = {n: tables[n].check(v) for n, v in saved.items()}
+        progress, capped = self._checked_evidence(stages)
         super()._load(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
                 tables[n].load(value)
         self._stage, self._stage_ends = stage, list(ends)
+        self._progress, self._capped = progress, capped
+
+    def _checked_evidence(self, stages: Mapping[str, Any]) -> tuple[_Progress, dict[int, tuple[float, float]]]:
+        """The stage's evidence and the capped stages from a state dict (absent before lexalm 0.2: none)."""
+        ev, capped = stages.get("evidence", {}), stages.get("capped", {})
+        try:
+            seen = {str(n): m.cpu().bool().clone() for n, m in dict(ev.get("seen", {})).items()}
+            calm, grad, grad_max = int(ev.get("calm", 0)), ev.get("grad"), float(ev.get("grad_max", 0.0))
+            caps = {int(k): (float(v[0]), float(v[1])) for k, v in dict(capped).items()}
+        except (TypeError, ValueError, AttributeError) as err:
+            raise ValueError(f"state dict stage evidence is malformed ({err})") from None
+        if not set(seen) <= set(self._blocks) or any(not 0 <= k < len(self._levels) for k in caps):
+            raise ValueError("state dict stage evidence names other blocks or levels")
+        return _Progress(seen, calm, None if grad is None else float(grad), grad_max), caps
+
+
+@dataclass
+class _Progress:
+    """What a stage has shown so far: the rows of its blocks given, how many updates in a row were calm (every gap
+    within ``tol``), and the gradient norms at its updates."""
+
+    seen: dict[str, Tensor] = field(default_factory=dict)
+    calm: int = 0
+    grad: float | None = None
+    grad_max: float = 0.0
+    warned: bool = False
+
+    def see(self, given: Mapping[str, list[Tensor | None]], shapes: Mapping[str, tuple[int, ...]]) -> bool:
+        """Mark the rows given; True when this update gave rows and every row has now been given in the stage."""
+        any_rows = False
+        for name, indices in given.items():
+            mask = self.seen.get(name)
+            if mask is None:
+                mask = self.seen[name] = torch.zeros(shapes[name][0], dtype=torch.bool)
+            for index in indices:
+                any_rows = True
+                mask[slice(None) if index is None else index.cpu()] = True
+        return any_rows and all(bool(m.all()) for m in self.seen.values())
+
+    def record(self, calm: bool, grad: float | None, grad_tol: float) -> bool:
+        """Take one update's evidence; True when the stage has settled."""
+        self.calm = self.calm + 1 if calm else 0
+        self.grad = grad
+        if grad is not None:
+            self.grad_max = max(self.grad_max, grad)
+        stationary = grad is not None and (grad <= grad_tol or grad <= 1e-3 * self.grad_max)
+        return self.calm >= 1 and stationary
+
+    def ratio(self) -> float:
+        return math.nan if self.grad is None or self.grad_max == 0 else self.grad / self.grad_max
 
 
 def _max_abs(t: Tensor) -> float:

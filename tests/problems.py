@@ -303,6 +303,7 @@ def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -
         v = v + t * step
     with torch.no_grad():
         x.copy_(v)
+    x.grad = grad(f)(v).detach()  # as a torch optimizer leaves it: the gradient at the point returned
 
 
 def run_staged(case: Case, outer: int, **kwargs) -> tuple[HierarchicalALM, list[Tensor]]:

@@ -117,3 +117,25 @@ def test_shape_checks():
     with pytest.raises(ValueError, match="does not broadcast"):
         cones.Box(torch.zeros(3), 1.0).check_shape((10, 2))
     cones.Box(torch.zeros(2), 1.0).check_shape((10, 2))
+
+
+def test_box_bounds_per_row_for_a_batch_of_problems():
+    """Bounds of the full residual's shape: one box per row (a batch of problems); rows by index are refused."""
+    lo, up = -torch.arange(3.0).unsqueeze(1).expand(3, 2), torch.arange(3.0).unsqueeze(1).expand(3, 2)
+    box = cones.Box(lo, up)
+    box.check_shape((3, 2))
+    z = torch.full((3, 2), 5.0)
+    assert box.project(z).tolist() == [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]
+    assert box.violation(z).tolist() == pytest.approx([5 * 2**0.5, 4 * 2**0.5, 3 * 2**0.5])
+    with pytest.raises(ValueError, match=r"per row.*full residual"):
+        box.project(z[:2])
+    with pytest.raises(ValueError, match="does not broadcast"):
+        box.check_shape((4, 2))
+    from lexalm import ConstraintBlock, HierarchicalALM
+
+    alm = HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
+                          [ConstraintBlock("b", box, shape=(3, 2), penalty=1.0, reduction="sum")])  # fmt: skip
+    alm.update_multipliers({"b": z})
+    assert alm.multipliers("b").tolist() == [[-5.0, -5.0], [-4.0, -4.0], [-3.0, -3.0]]
+    with pytest.raises(ValueError, match="row to row"):
+        alm.update_multipliers({"b": (z[:2], torch.tensor([2, 0]))})  # a permutation would misalign the boxes

@@ -361,7 +361,9 @@ def test_staged_alm_keeps_a_copy_of_what_it_keeps():
 
 def test_staged_stages_end_the_same_with_float64_residuals_of_float32_blocks():
     def ends(dtype):
-        s = StagedALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1), [
+        x = torch.zeros(1, requires_grad=True)
+        x.grad = torch.zeros(1)  # a stationary inner solve
+        s = StagedALM(torch.optim.SGD([x], lr=0.1), [
             ConstraintBlock("h", cones.Nonpositive(), 0, shape=(1,)), ConstraintBlock("l", cones.Nonpositive(), 1,
             shape=(1,))])  # fmt: skip
         for _ in range(20):

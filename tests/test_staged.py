@@ -249,3 +249,92 @@ def test_objective_is_ignored_only_before_the_last_stage():
     value = alm.lagrangian(objective(CASE["7"], x), res)
     # stage 0: only the top level's squared distance, 0.5 * dist^2 = 0 at x0 + x1 = 3 >= 2
     assert float(value.detach()) == 0.0
+
+
+# ---------------------------------------------------------------- no silently wrong answer (inexact inner solves)
+def _case7_run(optimizer, steps, outer=100, **kw):
+    case = CASE["7"]
+    x = torch.tensor(case.c, dtype=F64, requires_grad=True)
+    blocks = [ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+              for k, b in enumerate(case.blocks)]  # fmt: skip
+    alm = StagedALM(optimizer([x]), blocks, **kw)
+    from problems import residuals
+
+    for _ in range(outer):
+        for _ in range(steps):
+            alm.zero_grad()
+            alm.lagrangian(objective(case, x), residuals(case, x)).backward()
+            alm.step()
+        alm.update_multipliers(residuals(case, x.detach()))
+    return alm
+
+
+@pytest.mark.parametrize(
+    "optimizer, steps, kw",
+    [
+        (lambda p: torch.optim.SGD(p, lr=1e-4), 2, {"tol": 1e-3}),
+        (lambda p: torch.optim.SGD(p, lr=1e-3), 5, {"max_stage_iterations": [2, 5]}),
+        (lambda p: torch.optim.Adam(p, lr=1e-2), 50, {}),
+    ],
+    ids=["sgd-1e-4-x2-tol-1e-3", "sgd-1e-3-x5-capped", "adam-1e-2-x50"],
+)
+def test_inexact_inner_solves_never_present_a_wrong_shift_as_settled(optimizer, steps, kw):
+    """Case 7, 100 outer iterations: the low level's shift is within 1e-2 of (2, 0), or the report says it is not
+    settled. (Before: the first two ended stage 1 after 2 outer iterations on an estimate that barely moved, froze
+    shifts of (2.9988, 3.9992) and (2.93, 3.95), and the report called the level infeasible by 4.999.)"""
+    alm = _case7_run(optimizer, steps, **kw)
+    rep = alm.report()
+    assert str(rep).startswith("StagedALM report")
+    right = alm.stage == 2 and float((alm.shift("b1") - torch.tensor([2.0, 0.0], dtype=F64)).abs().max()) <= 1e-2
+    assert right or rep.levels[1].status == "not settled", (alm.stage, alm.stage_ends, alm.shift("b1"), str(rep))
+
+
+def test_an_update_with_no_rows_of_the_stage_is_no_evidence():
+    """Rows given by index: an update that gives the stage's block no rows (the change over them is 0) must not end
+    the stage; nor may one before every row was given once."""
+    x = torch.zeros(4, dtype=F64, requires_grad=True)
+    alm = StagedALM(torch.optim.SGD([x], lr=0.0), [
+        ConstraintBlock("hi", cones.Nonpositive(), priority=0, shape=(4,), dtype=F64),
+        ConstraintBlock("lo", cones.Nonpositive(), priority=1, shape=(4,), dtype=F64)])  # fmt: skip
+    x.grad = torch.zeros(4, dtype=F64)  # stationary
+    empty = (torch.zeros(0, dtype=F64), torch.zeros(0, dtype=torch.long))
+    half = (torch.ones(2, dtype=F64), torch.tensor([0, 1]))
+    alm.update_multipliers({"hi": half, "lo": empty})
+    for _ in range(5):
+        alm.update_multipliers({"hi": empty, "lo": empty})
+        alm.update_multipliers({"hi": half, "lo": empty})  # rows 2, 3 never given
+    assert alm.stage == 0
+    alm.update_multipliers({"hi": (torch.ones(2, dtype=F64), torch.tensor([2, 3])), "lo": empty})
+    alm.update_multipliers({"hi": -torch.ones(4, dtype=F64), "lo": empty})
+    assert alm.stage == 0  # the estimate moved (from 1 to 0 on every row)
+    alm.update_multipliers({"hi": -torch.ones(4, dtype=F64), "lo": empty})
+    assert alm.stage == 1  # every row given, calm, stationary
+
+
+def test_a_stalled_solver_does_not_end_a_stage():
+    """An estimate that stops changing because the iterate stopped moving (gradient far from 0) is not settled."""
+    case = CASE["7"]
+    x = torch.tensor(case.c, dtype=F64, requires_grad=True)
+    alm = StagedALM(torch.optim.SGD([x], lr=0.0), [  # lr 0: the iterate never moves
+        ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+        for k, b in enumerate(case.blocks)])  # fmt: skip
+    from problems import residuals
+
+    for _ in range(20):
+        alm.zero_grad()
+        alm.lagrangian(objective(case, x), residuals(case, x)).backward()
+        alm.step()
+        alm.update_multipliers(residuals(case, x.detach()))
+    # stage 0 is solved where it starts (x already meets level 0: its distance and gradient are 0); stage 1 is not
+    assert alm.stage == 1 and alm.report().levels[1].status == "not settled"
+
+
+def test_without_gradients_stages_end_only_on_their_cap_and_say_so():
+    x = torch.zeros(1, requires_grad=True)
+    alm = StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), 0, shape=(1,)),
+                    ConstraintBlock("b", cones.Nonpositive(), 1, shape=(1,))], max_stage_iterations=3)  # fmt: skip
+    with pytest.warns(RuntimeWarning, match="no gradients"):
+        for _ in range(4):
+            alm.update_multipliers({"a": torch.zeros(1), "b": torch.ones(1)})
+    assert alm.stage_ends == [3]
+    assert alm.report().levels[0].status == "not settled"  # frozen on the cap
