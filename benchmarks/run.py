@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-BASELINES = {"hand", "bare", "plain"}
+BASELINES = {"hand", "bare", "plain", "fp32"}
 TARGETS = {
     "tiny step": "lexalm overhead above hand <= 1/5 of Cooper's",
     "toy-car MLP step": "lexalm <= 1.03 x hand",
@@ -42,6 +42,7 @@ def main() -> None:
 def print_tables(data: dict) -> None:
     """The tables of benchmarks/README.md from a pytest-benchmark JSON report."""
     groups: dict[str, dict[str, float]] = {}
+    flop: dict[tuple[str, str], float] = {}
     convergence = [b["extra_info"] for b in data["benchmarks"] if b["group"] == "convergence"]
     toy = [b["extra_info"] for b in data["benchmarks"] if b["group"] == "toy car per schedule"]
     for b in data["benchmarks"]:
@@ -49,6 +50,8 @@ def print_tables(data: dict) -> None:
             continue
         impl = b["params"]["impl"] if b.get("params") else b["name"]
         groups.setdefault(b["group"], {})[impl] = b["stats"]["median"]
+        if "flop" in b.get("extra_info", {}):
+            flop[b["group"], impl] = b["extra_info"]["flop"]
     cores = data["machine_info"].get("cpu", {}).get("count")
     threads = os.environ.get("LEXALM_BENCH_THREADS", "1")
     print(f"machine: {platform.machine()}, {cores} cores; torch {torch.__version__}, {threads} torch thread(s) "
@@ -58,7 +61,8 @@ def print_tables(data: dict) -> None:
         base = next((impls[k] for k in impls if k in BASELINES), None)
         for impl, median in impls.items():
             ratio = f"{median / base:.3f}" if base else "–"
-            rows.append([group, impl, f"{median * 1e3:.3f} ms", ratio, TARGETS.get(group, "")])
+            rate = f" ({flop[group, impl] / median / 1e9:.0f} GFLOP/s)" if (group, impl) in flop else ""
+            rows.append([group, impl, f"{median * 1e3:.3f} ms{rate}", ratio, TARGETS.get(group, "")])
         if group == "toy-car MLP step" and {"lexalm", "lexalm compiled"} <= impls.keys():
             ratio = impls["lexalm compiled"] / impls["lexalm"]
             rows.append([group, "torch.compile / eager", f"{ratio:.3f}", "–", "reported"])

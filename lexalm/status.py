@@ -13,11 +13,13 @@ to the level's largest shift and largest violation (least squares), and takes
 :math:`y_\infty` as the limit, with an uncertainty of three standard errors of the
 fit (noisy inner solves widen it). Then
 
-- **infeasible**: the limit shift is above ``tol`` beyond its uncertainty, and so is
-  the median of the shifts over the window;
+- **infeasible**: the limit shift is above ``tol`` beyond its uncertainty, by the fit
+  over the window and by the fit over its newer half (a law the figures do not follow
+  yet gives the two different limits; the newer half's fit uses the first rate only), and the median of the shifts over the window
+  is above ``tol`` too;
 - **feasible**: the limit shift and the limit violation are both below ``tol``
-  beyond their uncertainties (the current violation may still be above it: it
-  falls with the rate), or the medians of the shifts and violations over the window
+  beyond their uncertainties, by both fits (the current violation may still be above
+  it: it falls with the rate), or the medians of the shifts and violations over the window
   are below ``tol`` and the limit shift is not above it beyond its uncertainty
   (noisy inner solves, whose spikes the medians ignore: the figures are there already);
 - **not settled**: neither can be said yet (too few points, too noisy, or a limit
@@ -158,7 +160,7 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
 
     Example:
         >>> from lexalm.status import Point, decide
-        >>> rates = [(1 / (3 * (i + 1)),) for i in range(6)]
+        >>> rates = [(1 / (3 * (i + 1)),) for i in range(12)]
         >>> feasible = [Point(i + 1, r, 2 * r[0], 2 * r[0]) for i, r in enumerate(rates)]   # -> 0
         >>> decide(feasible, 1e-3)[0]
         'feasible'
@@ -174,15 +176,20 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
     if not (math.isfinite(last.shift) and math.isfinite(last.violation)):
         return "unknown", nan, nan
     use = window(points)
-    x = [p.rates for p in use]
-    shift = limit(x, [p.shift for p in use])
-    violation = limit(x, [p.violation for p in use])
+    newer = use[len(use) // 2 :]  # the window's newer half: a fit that the data follow agrees with itself there
+    shift, violation = _limits(use)
+    shift_new, violation_new = _limits(newer, first_rate=True)
     recent_shift = statistics.median(p.shift for p in use)  # robust to the spikes of stochastic inner solves
     recent_violation = statistics.median(p.violation for p in use)
-    if shift.lower > tol and recent_shift > tol:
+    if shift.lower > tol and shift_new.lower > tol and recent_shift > tol:
         return "infeasible", shift, violation
-    settling = shift.upper <= tol and violation.upper <= tol  # above tol now, the fit says it falls below
+    settling = max(shift.upper, violation.upper, shift_new.upper, violation_new.upper) <= tol  # falls below tol
     there = recent_shift <= tol and recent_violation <= tol and shift.lower <= tol  # below tol already
     if settling or there:
         return "feasible", shift, violation
     return "not settled", shift, violation
+
+
+def _limits(points: Sequence[Point], first_rate: bool = False) -> tuple[Limit, Limit]:
+    x = [p.rates[:1] if first_rate else p.rates for p in points]
+    return limit(x, [p.shift for p in points]), limit(x, [p.violation for p in points])

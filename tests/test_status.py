@@ -108,7 +108,7 @@ def test_unknown_before_any_update_and_for_a_level_given_no_rows():
     assert [lv.status for lv in alm.report()] == ["unknown", "unknown"]
     assert "no multiplier update yet" in str(alm.report())
     empty = (torch.zeros(0), torch.zeros(0, dtype=torch.long))
-    for _ in range(5):
+    for _ in range(10):
         alm.update_multipliers({"a": torch.ones(3), "b": empty})
     rep = alm.report()
     assert rep.levels[1].status == "unknown" and "no rows at the last update" in str(rep)

@@ -13,7 +13,7 @@ hierarchy keeps the cap and misses the floor by as little as the cap allows.
 import matplotlib.pyplot as plt
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules
+from lexalm import ConstraintBlock, HierarchicalALM, cones
 
 torch.manual_seed(0)
 torch.set_num_threads(1)
@@ -23,16 +23,16 @@ floor_rows = (x.squeeze(1) >= 0.5) & (x.squeeze(1) <= 1.0)
 model = torch.nn.Sequential(torch.nn.Linear(1, 64), torch.nn.Tanh(), torch.nn.Linear(64, 1))
 
 # %%
-# What changes: wrap the optimizer and declare the blocks. Under the default
-# ``"mean"`` reduction a row weighs ``penalty / rows``; the cap has 201 rows
-# against the floor's 26, so its penalty grows, ``15 (i + 1)``.
+# What changes: wrap the optimizer and declare the blocks, with lexalm's defaults:
+# no penalty, reduction or tolerance is set. (The defaults give the floor's 26
+# rows 26/201 of their schedule, so that no floor row outweighs a cap row; see
+# the theory page.)
 alm = HierarchicalALM(
     torch.optim.Adam(model.parameters(), lr=3e-3),
     [
-        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(201,), penalty=schedules.Polynomial(15, 1)),
+        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(201,)),
         ConstraintBlock("floor", cones.Nonnegative(), priority=1, shape=(int(floor_rows.sum()),)),
     ],
-    feasibility_tol=1e-2,
 )
 
 
@@ -55,7 +55,8 @@ for _outer in range(30):
 
 # %%
 # What ``report()`` says: level 0 feasible, level 1 infeasible, its violation
-# (0.3 on each of 26 rows, :math:`\sqrt{26}\cdot 0.3 \approx 1.53`) minimized.
+# minimized (0.3 on each of 26 rows in the limit, :math:`\sqrt{26}\cdot 0.3
+# \approx 1.53`); beside each current figure, the limit the status rule fits.
 print(alm.report())
 
 # %%

@@ -10,9 +10,11 @@ closest-feasible shift is 2 (the violation of :math:`x_0 + x_1 \\le 0` at
 
 The report gives per block and level the penalty, the violation, the
 multiplier norm, the shift estimate :math:`-(\\lambda^+ - \\lambda)/\\gamma` and a
-status: a level is infeasible when its largest per-row shift estimate exceeds
-``feasibility_tol``. Multipliers alone do not tell: the feasible high level's
-multipliers grow too, since it pushes back against the level below.
+status decided from the history of each level's figures: the theory says the
+feasible high level's residual falls like :math:`\\nu\\gamma_{low}/\\gamma_{high}`, so
+the report fits that law over the last half of the run and reads the limit.
+Multipliers alone do not tell: the feasible high level's multipliers grow too,
+since it pushes back against the level below.
 """
 
 import matplotlib.pyplot as plt
@@ -29,11 +31,11 @@ alm = HierarchicalALM(opt, [
                     dtype=torch.float64),
     ConstraintBlock("low", cones.Nonpositive(), priority=1, penalty=schedules.Harmonic(5), shape=(2,), reduction="sum",
                     dtype=torch.float64),
-], feasibility_tol=1e-2)  # fmt: skip
+])  # fmt: skip
 # With the paper's schedule the feasible high level's residual is still ~2e-3 after
-# 300 outer iterations (it falls like nu * gamma_low / gamma_high): under the default
-# tolerance 1e-3 the status would read "infeasible" for it. The tolerance is the
-# user's statement of "satisfied enough".
+# 300 outer iterations (it falls like nu * gamma_low / gamma_high), above the default
+# tolerance 1e-3: one value against the tolerance would call it infeasible. The fit
+# over the history reads its limit, 0, and calls it feasible from the first iterations.
 
 
 def residuals(v):
@@ -47,12 +49,14 @@ def closure():
     return loss
 
 
-rows = []
+rows, statuses = [], []
 for _ in range(300):
     alm.step(closure)
     alm.update_multipliers(residuals(x.detach()))
     rows.append(alm.report().to_dict())
+    statuses.append([lv.status for lv in alm.report().levels])
 print(alm.report())
+print("statuses at outer iterations 1-10:", statuses[:10])
 
 # %%
 # Over outer iterations: the low level's shift estimate settles at 2 quickly,

@@ -33,7 +33,10 @@ def residuals(x):
 
 
 def newton(alm, x):
-    """Exact inner solve: Newton steps (the pseudo-inverse where the Hessian is singular) with backtracking."""
+    """Exact inner solve: Newton steps (the pseudo-inverse where the Hessian is singular) with backtracking.
+
+    Like a torch optimizer it leaves the gradient at the point it returns in ``x.grad``: StagedALM reads it to
+    tell a settled stage from a stalled solver."""
 
     def lagrangian(v):
         return alm.lagrangian(0.5 * (v - c).square().sum(), residuals(v))
@@ -48,29 +51,31 @@ def newton(alm, x):
         while t > 1e-12 and lagrangian(v + t * step) > lagrangian(v) + 1e-4 * t * float(g @ step):
             t /= 2
         v = v + t * step
-    return v
+    with torch.no_grad():
+        x.copy_(v)
+    x.grad = grad(lagrangian)(v)
 
 
 def run(make, outer=100):
-    x = c.clone()
+    x = c.clone().requires_grad_(True)
     blocks = [
         ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), reduction="sum", dtype=F64),
         ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), reduction="sum", dtype=F64),
     ]
-    alm = make(blocks)
+    alm = make(blocks, x)
     errors = []
     for _ in range(outer):
-        x = newton(alm, x)
-        alm.update_multipliers(residuals(x))
-        errors.append(float((x - answer).norm()))
+        newton(alm, x)
+        alm.update_multipliers(residuals(x.detach()))
+        errors.append(float((x.detach() - answer).norm()))
     return alm, errors
 
 
 def hierarchical(high, low):
-    def make(blocks):
+    def make(blocks, x):
         blocks = [ConstraintBlock(b.name, b.cone, priority=b.priority, shape=b.shape, reduction="sum", dtype=F64,
                                   penalty=p) for b, p in zip(blocks, (high, low))]  # fmt: skip
-        return HierarchicalALM(torch.optim.SGD([torch.zeros(1)], lr=0.0), blocks)
+        return HierarchicalALM(torch.optim.SGD([x], lr=0.0), blocks)
 
     return make
 
@@ -78,7 +83,7 @@ def hierarchical(high, low):
 runs = {
     "hierarchical, paper's schedule 15 | 5/(i+1)": run(hierarchical(schedules.Constant(15), schedules.Harmonic(5))),
     "hierarchical, 15(i+1) | 5/(i+1)": run(hierarchical(schedules.Polynomial(15, 1), schedules.Harmonic(5))),
-    "StagedALM, penalty 1e3": run(lambda blocks: StagedALM(torch.optim.SGD([torch.zeros(1)], lr=0.0), blocks)),
+    "StagedALM, penalty 1e3": run(lambda blocks, x: StagedALM(torch.optim.SGD([x], lr=0.0), blocks)),
 }
 
 # %%

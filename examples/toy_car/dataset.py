@@ -103,6 +103,9 @@ def load_or_generate(cfg: Config, root: Path, n: int, seed: int, log=print) -> T
     td = generate(cfg, n, seed)
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # a directory's usual mode, not mkdtemp's private 0700
     try:
         td.memmap_(tmp / "data")
         versions = {"torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,

@@ -1,4 +1,5 @@
-"""The paper's figures: environment and rollouts, total-acceleration histograms, control histograms."""
+"""The paper's figures (environment and rollouts, total-acceleration and control histograms), training curves,
+and Table I against the measured rates."""
 
 from __future__ import annotations
 
@@ -89,50 +90,85 @@ def acceleration_histograms(rollouts: dict[str, TensorDict], cfg: Config, path: 
 
 
 def control_histograms(rollouts: dict[str, TensorDict], path: Path) -> None:
-    """Fig. 3: histograms of a and tau, expert vs learned, one row per method."""
+    """Fig. 3: histograms of a and tau, expert vs learned, one row per method, every panel labelled."""
     methods = [m for m in LABELS if m in rollouts]
-    fig, axes = plt.subplots(len(methods), 2, figsize=(9, 2.8 * len(methods)), squeeze=False)
+    fig, axes = plt.subplots(len(methods), 2, figsize=(10, 2.9 * len(methods)), squeeze=False)
     expert = rollouts["expert"].get("action").reshape(-1, 2)
     for row, m in zip(axes, methods):
         learned = rollouts[m].get("action").reshape(-1, 2)
-        for j, (ax, name) in enumerate(zip(row, ("a [m/s²]", "τ = tan δ"))):
+        for j, (ax, name) in enumerate(zip(row, ("longitudinal acceleration a [m/s²]", "steering τ = tan δ"))):
             lo = float(torch.minimum(expert[:, j].min(), learned[:, j].min()))
             hi = float(torch.maximum(expert[:, j].max(), learned[:, j].max()))
             bins = torch.linspace(lo, hi + 1e-6, 60)
             ax.hist(expert[:, j], bins=bins, alpha=0.5, label="expert", color="tab:blue")
-            ax.hist(learned[:, j], bins=bins, alpha=0.5, label="learned", color="tab:red")
+            ax.hist(learned[:, j], bins=bins, alpha=0.5, label=LABELS[m], color="tab:red")
             ax.set_yscale("log")
             ax.set_xlabel(name)
-            ax.set_title(LABELS[m])
-    axes[0][0].legend()
+            ax.set_ylabel("steps (log)")
+            ax.set_title(f"{LABELS[m]}: {'a' if j == 0 else 'τ'}")
+            ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-CURVES = (("penalty", "penalty γ"), ("violation_max", "largest row violation"), ("multiplier_norm", "‖λ‖"))
+CURVES = (("penalty", "penalty γ"), ("violation_max", "largest row violation (train)"), ("multiplier_norm", "‖λ‖₂"))
+BLOCK_STYLES = {"pedestrian": ("tab:green", "-", "o"), "total_acc": ("tab:purple", "--", "s")}
 
 
 def training_curves(histories: dict[str, list[dict]], path: Path) -> None:
-    """Penalty, largest violation and multiplier norm of every block against outer iterations, per method.
+    """Fig. 4: penalty, largest violation and multiplier norm of every block against outer iterations; one row of
+    panels per method, one colour, line style and marker per block, a legend in every panel.
 
     ``histories`` are the per-outer-iteration ``Report.to_dict()`` rows that ``train`` returns.
     """
-    fig, axes = plt.subplots(1, len(CURVES), figsize=(4.2 * len(CURVES), 3.4))
-    styles = {"pedestrian": "-", "total_acc": "--"}
-    colors = dict(zip(LABELS, ("C0", "C1", "C2")))
-    for ax, (field, title) in zip(axes, CURVES):
-        for method, rows in histories.items():
-            outer = [r["outer_iteration"] for r in rows]
+    methods = list(histories)
+    fig, axes = plt.subplots(len(methods), len(CURVES), figsize=(4.3 * len(CURVES), 2.9 * len(methods)),
+                             squeeze=False)  # fmt: skip
+    for row, method in zip(axes, methods):
+        rows = histories[method]
+        outer = [r["outer_iteration"] for r in rows]
+        for ax, (field, title) in zip(row, CURVES):
             for key in sorted({k for r in rows for k in r if k.endswith(f"/{field}") and k.count("/") == 2}):
                 block = key.split("/")[1]
+                color, style, marker = BLOCK_STYLES.get(block, ("k", ":", "x"))
                 values = [max(r[key], 1e-12) for r in rows]
-                ax.plot(outer, values, styles.get(block, ":"), color=colors.get(method, "k"),
-                        label=f"{LABELS.get(method, method)}: {block}")  # fmt: skip
-        ax.set_yscale("log")
-        ax.set_xlabel("outer iteration")
-        ax.set_title(title)
-    axes[0].legend(fontsize=6)
+                ax.plot(outer, values, style, color=color, marker=marker, ms=3, label=block)
+            ax.set_yscale("log")
+            ax.set_xlabel("outer iteration")
+            ax.set_ylabel(title)
+            ax.set_title(f"{LABELS.get(method, method)}")
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+PAPER = {"expert": 18.0, "hierarchical": 0.0, "acc_only": 31.0, "flat": 14.0}  # Table I of the paper, %
+
+
+def table_figure(runs: list[dict], path: Path, title: str) -> None:
+    """The paper's Table I against the measured collision rates: one group of bars per method, one bar per seed
+    with its 95% Wilson interval, the paper's value as a black diamond.
+
+    ``runs`` are results.json dicts (one per seed).
+    """
+    methods = [m for m in ("expert", *LABELS) if all(m in r["methods"] for r in runs)]
+    names = {"expert": "Expert", **LABELS}
+    fig, ax = plt.subplots(figsize=(1.9 * len(methods) + 2.5, 3.8))
+    width = 0.8 / max(len(runs), 1)
+    for k, m in enumerate(methods):
+        for j, r in enumerate(runs):
+            rate = 100 * r["methods"][m]["collision_rate"]
+            lo, hi = (100 * v for v in r["methods"][m]["collision_ci95"])
+            x = k - 0.4 + width * (j + 0.5)
+            ax.bar(x, rate, width * 0.9, color=f"C{j % 10}", label=f"seed {r['seed']}" if k == 0 else None)
+            ax.errorbar(x, rate, yerr=[[max(rate - lo, 0.0)], [max(hi - rate, 0.0)]], color="k", lw=0.8, capsize=2)
+        ax.plot(k, PAPER[m], "D", color="k", ms=7, label="paper (Table I)" if k == 0 else None)
+    ax.set_xticks(range(len(methods)), [names[m] for m in methods])
+    ax.set_ylabel("collision rate [%] (95% interval)")
+    ax.set_title(title)
+    ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

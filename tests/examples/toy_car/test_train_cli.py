@@ -81,10 +81,14 @@ def test_summarize_reads_results(tmp_path, capsys):
         run["methods"][m] = {"collision_rate": rate, "collision_rate_event": rate * 2, "events": 600,
                              "acc_violation_step_share": 0.01, "acc_excess_mean": 0.1, "acc_excess_max": 0.2,
                              "offroad_rate": 0.0}  # fmt: skip
+    for m in run["methods"]:
+        run["methods"][m]["collision_ci95"] = [0.0, 0.5]
     (tmp_path / "r.json").write_text(json.dumps(run))
-    summarize([str(tmp_path / "r.json")])
+    summarize([str(tmp_path / "r.json"), "--figure", str(tmp_path / "table.png")])
     out = capsys.readouterr().out
     assert "| 3 | 18.0% | 0.0% | 30.0% | 10.0% | yes |" in out
+    assert "| flat | 10.0%, seed 3: 10.0% | 0.0%, seed 3: 0.0% |" in out  # the worst seed per method
+    assert (tmp_path / "table.png").stat().st_size > 10_000
 
 
 def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
