@@ -13,17 +13,18 @@ to the level's largest shift and largest violation (least squares), and takes
 :math:`y_\infty` as the limit, with an uncertainty of three standard errors of the
 fit (noisy inner solves widen it). Then
 
-- **infeasible**: the limit shift is above ``tol`` beyond its uncertainty, by the fit
-  over the window and by the fit over its newer half (a law the figures do not follow
-  yet gives the two different limits; the newer half's fit uses the first rate only), and the median of the shifts over the window
+- **infeasible**: the limit shift is above ``tol`` beyond its uncertainty by the fit
+  over the window, the fit over its newer half puts it above ``tol`` too (a law the
+  figures do not follow yet gives the two different limits; the newer half's fit
+  uses the first rate only), and the median of the shifts over the window
   is above ``tol`` too;
 - **feasible**: the limit shift and the limit violation are both below ``tol``
   beyond their uncertainties, by both fits (the current violation may still be above
   it: it falls with the rate), or the medians of the shifts and violations over the window
   are below ``tol`` and the limit shift is not above it beyond its uncertainty
   (noisy inner solves, whose spikes the medians ignore: the figures are there already);
-- **not settled**: neither can be said yet (too few points, too noisy, or a limit
-  near ``tol``);
+- **not settled**: neither can be said yet (fewer than 5 points in the window, too
+  noisy, or a limit near ``tol``);
 - **unknown**: no figures (no update yet, no rows at the last one, or figures that
   are not finite).
 
@@ -54,7 +55,8 @@ __all__ = ["Limit", "Point", "Status", "decide", "keep", "limit"]
 Status = Literal["feasible", "infeasible", "not settled", "unknown"]
 
 SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
-MIN_POINTS = 3
+MIN_POINTS = 3  # for a fit
+VERDICT_POINTS = 5  # for a verdict: a window of fewer points can follow the law's early transient
 
 
 @dataclass(frozen=True)
@@ -176,12 +178,15 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
     if not (math.isfinite(last.shift) and math.isfinite(last.violation)):
         return "unknown", nan, nan
     use = window(points)
+    if len(use) < VERDICT_POINTS:
+        shift, violation = _limits(use)
+        return "not settled", shift, violation
     newer = use[len(use) // 2 :]  # the window's newer half: a fit that the data follow agrees with itself there
     shift, violation = _limits(use)
     shift_new, violation_new = _limits(newer, first_rate=True)
     recent_shift = statistics.median(p.shift for p in use)  # robust to the spikes of stochastic inner solves
     recent_violation = statistics.median(p.violation for p in use)
-    if shift.lower > tol and shift_new.lower > tol and recent_shift > tol:
+    if shift.lower > tol and shift_new.value > tol and recent_shift > tol:
         return "infeasible", shift, violation
     settling = max(shift.upper, violation.upper, shift_new.upper, violation_new.upper) <= tol  # falls below tol
     there = recent_shift <= tol and recent_violation <= tol and shift.lower <= tol  # below tol already
