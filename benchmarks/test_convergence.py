@@ -29,11 +29,13 @@ def families(levels: int) -> dict:
         return {
             "paper 15 | 5/(i+1)": [S.Constant(15), S.Harmonic(5)],
             "polynomial 15(i+1) | 5/(i+1)": [S.Polynomial(15, 1), S.Harmonic(5)],
+            "default 15(i+1)^2 | 5/(i+1)": S.default_schedules(2),
             "polynomial 15(i+1)^2 | 5": [S.Polynomial(15, 2), S.Constant(5)],
             "geometric 15*1.5^i cap 1e4 | 5": [S.Geometric(15, 1.5, cap=1e4), S.Constant(5)],
         }
     return {
-        "default 15(i+1) | 15 | 5/(i+1)": S.default_schedules(3),
+        "0.1.0's default 15(i+1) | 15 | 5/(i+1)": [S.Polynomial(15, 1), S.Constant(15), S.Harmonic(5)],
+        "default 15(i+1)^4 | 15(i+1)^2 | 5/(i+1)": S.default_schedules(3),
         "polynomial 15(i+1)^2 | 15(i+1) | 5": [S.Polynomial(15, 2), S.Polynomial(15, 1), S.Constant(5)],
         "geometric caps 1e4 | 1e3 | 5": [S.Geometric(15, 1.5, cap=1e4), S.Geometric(15, 1.2, cap=1e3), S.Constant(5)],
     }

@@ -26,10 +26,12 @@ def families(n: int) -> dict[str, list]:
         return {
             "paper: 15, 5/(i+1)": [S.Constant(15), S.Harmonic(5)],
             "15(i+1), 5/(i+1)": [S.Polynomial(15, 1), S.Harmonic(5)],
+            "default: 15(i+1)^2, 5/(i+1)": S.default_schedules(2),
             "15(i+1)^2, 5": [S.Polynomial(15, 2), S.Constant(5)],
         }
     return {
-        "default: 15(i+1), 15, 5/(i+1)": S.default_schedules(3),
+        "0.1.0's default: 15(i+1), 15, 5/(i+1)": [S.Polynomial(15, 1), S.Constant(15), S.Harmonic(5)],
+        "default: 15(i+1)^4, 15(i+1)^2, 5/(i+1)": S.default_schedules(3),
         "15(i+1)^2, 15(i+1), 5": [S.Polynomial(15, 2), S.Polynomial(15, 1), S.Constant(5)],
     }
 

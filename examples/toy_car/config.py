@@ -14,7 +14,8 @@ from typing import Literal, get_args, get_type_hints
 
 # the choices of TrainConfig's string fields (checked when a config is made)
 PedSampling = Literal["in_batch", "stratified"]
-Schedule = Literal["paper", "polynomial", "polynomial2", "geometric", "staged"]  # see train.HIERARCHICAL_SCHEDULES
+# the names of train.HIERARCHICAL_SCHEDULES
+Schedule = Literal["paper", "polynomial", "polynomial2", "geometric", "default", "staged"]
 FlatNormalization = Literal["per_row", "per_block"]
 Precision = Literal["fp32", "bf16"]
 

@@ -41,6 +41,7 @@ HIERARCHICAL_SCHEDULES = {
     "polynomial": (schedules.Polynomial(15.0, 1), schedules.Harmonic(5.0)),
     "polynomial2": (schedules.Polynomial(15.0, 2), schedules.Constant(5.0)),
     "geometric": (schedules.Geometric(15.0, 1.5, cap=1e4), schedules.Constant(5.0)),
+    "default": (None, None),  # lexalm's defaults (15(i+1)^2 | 5/(i+1) and the row factors)
 }
 # schedule="staged": lexalm.StagedALM with these arguments. B's penalty as the paper's, A's squared distance weighed
 # as A's first penalty, the behaviour-cloning loss kept in the stages (a network with the objective off would forget
@@ -119,7 +120,7 @@ def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
         schedule = cfg.train.schedule
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {sorted(SCHEDULES)}, got {schedule!r}")
-        gamma_b, gamma_a = HIERARCHICAL_SCHEDULES[schedule] if schedule != "staged" else (None, None)
+        gamma_b, gamma_a = HIERARCHICAL_SCHEDULES.get(schedule, (None, None))  # staged: StagedALM sets them
         return [
             ConstraintBlock("pedestrian", cones.Nonpositive(), priority=0, penalty=gamma_b, shape=(n_b,)),
             ConstraintBlock("total_acc", cones.Nonpositive(), priority=1, penalty=gamma_a, shape=(n_a,)),

@@ -103,7 +103,7 @@ def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
     for name in SCHEDULES:
         cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, schedule=name))
         blocks = {b.name: b for b in make_blocks("hierarchical", data, cfg)}
-        if name == "staged":  # one constant penalty, given to StagedALM
+        if name in ("staged", "default"):  # StagedALM's one constant penalty; lexalm's defaults
             assert blocks["pedestrian"].penalty is None and blocks["total_acc"].penalty is None
             continue
         gamma_b, gamma_a = HIERARCHICAL_SCHEDULES[name]
