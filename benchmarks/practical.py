@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
                 o = outcome(problem, reports)
                 ok = "✓" if o["above"] <= 1e-3 else "✗"
                 ok_s = "✓" if abs(o["shift_error"]) <= 0.1 else "✗"
-                right = "" if o["right"] else " (wrong)"
+                right = {"right": "", "undecided": " (undecided)", "wrong": " (WRONG)"}[o["verdict"]]
                 print(f"| {name} | {'cosine' if anneal else 'constant'} | {seed} | {o['above']:.2e} {ok} | "
                       f"{100 * o['shift_error']:+.1f}% {ok_s} | {', '.join(o['statuses'])}{right} | "
                       f"{o['changes_after_10']} |", flush=True)  # fmt: skip

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
+import sys
 
 from torch import Tensor
 
-__all__ = ["finite_real", "nonnegative_int", "positive_finite", "positive_int"]
+__all__ = ["caller_level", "finite_real", "nonnegative_int", "positive_finite", "positive_int"]
+
+_PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
 
 def finite_real(value: object, what: str) -> float:
@@ -61,3 +65,12 @@ def positive_int(value: object, what: str) -> int:
     if number < 1:
         raise ValueError(f"{what} must be a positive int, got {number}")
     return number
+
+
+def caller_level() -> int:
+    """The ``stacklevel`` that points a warning given by the function calling this one at the first frame outside
+    lexalm (the user's line), however deep inside the package the warning is given."""
+    frame, level = sys._getframe(2), 2  # the warning function's caller is level 2 from warnings.warn's view
+    while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE):
+        frame, level = frame.f_back, level + 1
+    return level

@@ -26,19 +26,18 @@ figures, as a :class:`~lexalm.update.ChunkResult`; pure), and
 from __future__ import annotations
 
 import copy
-import math
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
 from functools import partial, reduce
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import nonnegative_int, positive_finite
+from ._checks import caller_level, nonnegative_int, positive_finite
 from .block import ConstraintBlock
 from .checkpoint import FORMAT_VERSION, block_record, dump_history, load_history, mismatches, upgrade
 from .distributed import sync_for
@@ -87,7 +86,7 @@ class HierarchicalALM(Optimizer):
         multipliers: Optional initial multipliers per block name, in the
             paper's sign (:math:`\lambda\in-\mathcal K^\circ`); default 0.
         feasibility_tol: Tolerance of the report's status rule (see
-            :mod:`lexalm.report`).
+            :mod:`lexalm.status`).
         check_values: Also check values (NaN/Inf, index range, duplicates) in
             :meth:`lagrangian`. Off by default: the checks synchronize with the
             device at every step. :meth:`update_multipliers` always checks.
@@ -163,7 +162,8 @@ class HierarchicalALM(Optimizer):
         self._device = torch.device(device)
         self._tables = {b.name: MultiplierTable(b, self._device) for b in blocks}
         self._reference: int | None = None  # N, the most rows of any block, once every shape is known
-        self._settle({n: t.shape for n, t in self._tables.items()}, stacklevel=3)
+        settled = self._settled({n: t.shape for n, t in self._tables.items()})
+        self._settle(settled)
         self._penalties = Penalties(self._blocks, self._device)
         self._penalties.set(self._penalties_at(0))
         self._state = OuterState()
@@ -180,6 +180,7 @@ class HierarchicalALM(Optimizer):
             levels = [[(n, self._schedules[n]) for n in level] for level in self._levels]
             for msg in check_hierarchy(levels):
                 warnings.warn(msg, ScheduleWarning, stacklevel=2)
+        _warn(settled)
 
     # ------------------------------------------------------------------ delegation
     @property
@@ -308,7 +309,9 @@ class HierarchicalALM(Optimizer):
         for name, rows in parsed.items():
             self._tables[name].allocate(rows.shape)
         if self._reference is None:  # the first time every shape is known
-            self._settle({n: t.shape for n, t in self._tables.items()})
+            settled = self._settled({n: t.shape for n, t in self._tables.items()})
+            _warn(settled)  # before the writes: an error changes nothing
+            self._settle(settled)
             self._penalties.set(self._penalties_at(self.outer_iteration))
         for name, rows in parsed.items():
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
@@ -343,9 +346,12 @@ class HierarchicalALM(Optimizer):
         """Diagnostics per block and level; changes nothing.
 
         Args:
-            residuals: ``None`` for the state at the last multiplier update; or
-                residuals of every block (held-out data, say), evaluated with the
-                current multipliers and penalties.
+            residuals: ``None`` for the figures of the last multiplier update; or
+                residuals of every block (held-out data, say), whose figures are
+                evaluated with the current multipliers and penalties. The levels'
+                statuses and limits are the run's either way: they come from the
+                history of the updates (:mod:`lexalm.status`), not from one set of
+                figures.
         """
         if residuals is None:
             figures, source = self._state.figures, "last update"
@@ -371,12 +377,9 @@ class HierarchicalALM(Optimizer):
             history = self._state.history[k] if k < len(self._state.history) else ()
             if not all(n in last for n in level) or all(last[n].rows == 0 for n in level):
                 history = ()
-            elif not history:  # figures without a history (a format-1 checkpoint): the rule starts over
+            elif not history:  # figures without a history (a format-1 checkpoint): the rule starts over from them
                 figures = [last[n].floats() for n in level if last[n].rows > 0]
-                shift, viol = max(f[3] for f in figures), max(f[1] for f in figures)
-                if math.isfinite(shift) and math.isfinite(viol):
-                    out.append(("not settled", Limit(shift, math.inf), Limit(viol, math.inf)))
-                    continue
+                history = (Point(self.outer_iteration, (), max(f[3] for f in figures), max(f[1] for f in figures)),)
             out.append(decide(history, self.feasibility_tol))
         return out
 
@@ -449,7 +452,7 @@ class HierarchicalALM(Optimizer):
             for n, t in self._tables.items()
         }  # fmt: skip
         settled = self._settled(shapes) if self._reference is None else None  # (applied with the writes below)
-        ours = self._records(i, settled[1] if settled else None)
+        ours = self._records(i, settled.schedules if settled else None)
         state = upgrade(state_dict, ours) if version == 1 else state_dict
         missing = {"method", "optimizer", "blocks", "multipliers", "last_update"} - set(state)
         if missing:
@@ -487,10 +490,10 @@ class HierarchicalALM(Optimizer):
                 raise ValueError(f"state dict 'last_update' entry {n!r} is malformed: {entry!r:.120}")  # fmt: skip
             figures[n] = RowStats(s.to(device=self._device), r)
         history = load_history(state.get("history"), len(self._levels), i)
-        penalties = self._penalties_at(i, settled[1] if settled else None)
+        penalties = self._penalties_at(i, settled.schedules if settled else None)
+        _warn(settled)  # before the writes: an error changes nothing
         self.optimizer.load_state_dict(state["optimizer"])  # validates before it writes
-        if settled is not None:
-            self._settle(shapes)
+        self._settle(settled)
         for n, checked in tables.items():
             self._tables[n].load(checked)
         self._state = OuterState(i, figures, history)
@@ -533,7 +536,7 @@ class HierarchicalALM(Optimizer):
             raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
         shapes = {n: t.shape or staged.shapes.get(n) for n, t in self._tables.items()}
         settled = self._settled(shapes) if self._reference is None else None  # (applied with the writes below)
-        penalties = self._penalties_at(self.outer_iteration + 1, settled[1] if settled else None)
+        penalties = self._penalties_at(self.outer_iteration + 1, settled.schedules if settled else None)
         results = {n: list(chunks) for n, chunks in staged.results.items()}
         shared: dict[str, Tensor] = {}  # under a process group: indexed blocks' new tables, all ranks' rows in them
         sync = self._sync
@@ -554,9 +557,9 @@ class HierarchicalALM(Optimizer):
                 shared[name] = sync.share_rows(current, [(c.index, c.multipliers) for c in chunks], name)
                 figures[name] = sync.reduce_stats(figures[name])
         state = self._next_state(figures, staged.shapes)
+        _warn(settled)  # before the writes: an error changes nothing
         # everything is checked: write
-        if settled is not None:
-            self._settle(shapes)
+        self._settle(settled)
         for name, chunks in results.items():
             table = self._tables[name]
             table.allocate(staged.shapes[name])
@@ -589,38 +592,29 @@ class HierarchicalALM(Optimizer):
     def _scaled(self, name: str, rows: Rows, term: Tensor) -> Tensor:
         """A block's term over ``rows`` (reduced by :func:`_own`) times its :func:`lexalm.weights.term_scale`."""
         block = self._blocks[name]
-        if block.reduction == "mean" or (block.reduction == "sum" and rows.index is None):
-            return term
         assert self._reference is not None  # lagrangian settles every shape first
-        n = table_rows(block, rows.shape)
-        return term * term_scale(block, rows.count, n, self._reference, rows.index is not None)
+        scale = term_scale(block, rows.count, table_rows(block, rows.shape), self._reference, rows.index is not None)
+        return term if scale == 1.0 else term * scale
 
-    def _settled(self, shapes: Mapping[str, tuple[int, ...] | None]) -> tuple[int, dict[str, Schedule]] | None:
-        """For these shapes: the most rows of any block, and the schedules with the defaults' row factors (None
-        while a shape is unknown); writes nothing."""
+    def _settled(self, shapes: Mapping[str, tuple[int, ...] | None]) -> _Settled | None:
+        """For these shapes: the most rows of any block, the schedules with the defaults' row factors, and the
+        inversions of the levels' weights (None while a shape is unknown); writes nothing."""
         reference = reference_rows(self._blocks, shapes)
         if reference is None:
             return None
         rows = {n: table_rows(b, shapes[n]) for n, b in self._blocks.items()}  # type: ignore[arg-type]
         factor = level_factors(self._levels, self._blocks, rows)
         schedules = {
-            n: Scaled(s, factor[self._level_of[n]])
-            if self._blocks[n].penalty is None and factor[self._level_of[n]] != 1.0
-            else s
+            n: Scaled(s, m) if self._blocks[n].penalty is None and (m := factor[self._level_of[n]]) != 1.0 else s
             for n, s in self._given.items()
         }
-        return reference, schedules
+        check = self._check_weights and len(self._levels) > 1
+        return _Settled(reference, schedules, inversions(self._levels, self._blocks, schedules, rows) if check else [])
 
-    def _settle(self, shapes: Mapping[str, tuple[int, ...] | None], stacklevel: int = 4) -> None:
-        """Once every shape is known: fix N and the defaults' factors, and warn if given penalties invert levels."""
-        settled = self._settled(shapes)
-        if settled is None or self._reference is not None:
-            return
-        self._reference, self._schedules = settled
-        if self._check_weights and len(self._levels) > 1:
-            rows = {n: table_rows(b, shapes[n]) for n, b in self._blocks.items()}  # type: ignore[arg-type]
-            for msg in inversions(self._levels, self._blocks, self._schedules, rows):
-                warnings.warn(msg, ScheduleWarning, stacklevel=stacklevel)
+    def _settle(self, settled: _Settled | None) -> None:
+        """Write a settling (N, the schedules) unless one is written already."""
+        if settled is not None and self._reference is None:
+            self._reference, self._schedules = settled.reference, settled.schedules
 
     def _known(self, name: str) -> str:
         if name not in self._blocks:
@@ -691,3 +685,17 @@ class HierarchicalALM(Optimizer):
 def _own(block: ConstraintBlock) -> F.Reduction:
     """The reduction the functional core applies to a block's rows: ``"uniform"`` averages, then scales."""
     return "mean" if block.reduction == "uniform" else block.reduction
+
+
+class _Settled(NamedTuple):
+    """What the row counts fix once every shape is known (:meth:`HierarchicalALM._settled`)."""
+
+    reference: int  # N, the most rows of any block
+    schedules: dict[str, Schedule]  # the given ones, the defaults times their level's factor
+    inverted: list[str]  # lexalm.weights.inversions' messages
+
+
+def _warn(settled: _Settled | None) -> None:
+    """Warn of a settling's inversions, at the user's line."""
+    for msg in settled.inverted if settled else ():
+        warnings.warn(msg, ScheduleWarning, stacklevel=caller_level())

@@ -34,7 +34,9 @@ class ConstraintBlock:
             can then be given by index, one multiplier per row. ``None``: taken
             from the first full residual given.
         reduction: ``"mean"`` (default) divides the block's term by the number
-            of rows given; ``"sum"`` is the paper's formula as written.
+            of rows given; ``"sum"`` is the paper's formula as written;
+            ``"uniform"`` weighs every row of every block alike (see
+            :mod:`lexalm.weights`).
         dtype: Dtype of the multiplier table, float32 or float64 (default: the
             default float dtype now). Lower-precision residuals are upcast to it;
             the math of a higher-precision residual is done in its own dtype.

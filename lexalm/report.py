@@ -1,15 +1,13 @@
 r"""Diagnostics: per block and per level, which levels are infeasible and by how much.
 
-The *status rule*: a level is **infeasible** when, at the last multiplier
-update, the largest per-row closest-feasible shift estimate of its blocks,
+A report holds each block's figures (violation and closest-feasible shift estimate,
 :math:`\max_r \lVert c_r - P_{\mathcal K}(c_r - \lambda_r/\gamma)\rVert
-= \max_r \lVert\lambda_r - \lambda^{+}_r\rVert/\gamma`, exceeds the tolerance
-``tol``; otherwise it is **feasible**. Multiplier growth alone is not used:
-a feasible level above an infeasible one also has growing multipliers (it
-pushes back), but its shift estimate tends to 0, since its multiplier
-increments scale with the lower level's penalty, not its own. Early in a run,
-a feasible level whose residual has not yet fallen below ``tol`` reads
-infeasible: the status is a statement about the current iterate.
+= \max_r \lVert\lambda_r - \lambda^{+}_r\rVert/\gamma`, in 2-norm and max over rows)
+and each level's status with its limit shift and violation. The statuses come from
+the history of the level's figures over the run (:mod:`lexalm.status`), not from one
+value: a feasible level above an infeasible one also has growing multipliers and a
+violation that falls only with the penalty ratio, and reads "not settled" until its
+figures' trend says where they go.
 """
 
 from __future__ import annotations
@@ -17,16 +15,15 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from .functional import row_norms
+from .status import Status
 
 __all__ = ["BlockReport", "LevelReport", "Report", "RowStats", "assemble"]
-
-Status = Literal["feasible", "infeasible", "not settled", "unknown"]
 
 
 @dataclass(frozen=True)

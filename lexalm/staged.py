@@ -29,16 +29,16 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import finite_real, positive_finite
+from ._checks import caller_level, finite_real, positive_finite
 from .alm import HierarchicalALM, _own
 from .block import ConstraintBlock
 from .cones import row_norms
@@ -50,7 +50,22 @@ from .status import Limit, Status, decide
 from .stopping import grad_sq_norm
 from .update import ChunkResult
 
-__all__ = ["StagedALM"]
+__all__ = ["STALL_WARNING", "Capped", "StagedALM"]
+
+STALL_WARNING = 50  # a stage without max_stage_iterations warns once after this many outer iterations
+
+
+class Capped(NamedTuple):
+    """How far from settled a stage was when its cap ended it.
+
+    Attributes:
+        change: The largest change of the estimate (or shortfall of a shifted constraint above) at its last update;
+            ``inf`` where a row had not been given twice.
+        gradient_ratio: The gradient norm at that update over the largest in the stage (``nan``: no gradients).
+    """
+
+    change: float
+    gradient_ratio: float
 
 
 class StagedALM(HierarchicalALM):
@@ -70,22 +85,29 @@ class StagedALM(HierarchicalALM):
         objective_weight: :math:`\omega`, the objective's weight during stages
             ``0..N-1`` (1 in the last stage).
         tol: A stage ends on evidence that its shift has settled: every row of its
-            blocks was given during the stage, the shift estimate changed by at most
-            ``tol`` (max abs over rows) since the last outer update, the shifted
-            constraints above it are within ``tol``, and the inner solve
-            ended at a stationary point (see ``grad_tol``). An update that gives the
-            stage's blocks no rows is no evidence.
-        grad_tol: The inner solve's stationarity: at the outer update the gradient
-            norm of the parameters' last Lagrangian is at most ``grad_tol``, or at
-            most 1e-3 of the largest seen in the stage. A stalled solver (an
-            estimate that stops changing because the iterate stopped moving) does
-            not pass; without gradients (zeroed after the last step) a stage ends
-            only by ``max_stage_iterations``, and a warning says so.
+            blocks is *confirmed* (its estimate changed by at most ``tol``, max abs,
+            between the last two outer updates that gave it in this stage, the last
+            one included), the update gave rows of the stage and the shifted
+            constraints above it are within ``tol`` over the rows it gave, and the
+            inner solve ended at a stationary point (see ``grad_tol``). A level
+            with no rows at all ends its stage at once, with an empty shift.
+        grad_tol: The inner solve's stationarity: the gradient norm of the
+            parameters at the last :meth:`step` before the outer update (or, if the
+            base optimizer was stepped directly, their ``.grad`` at the update) is
+            at most ``grad_tol``, or at most 1e-3 of the largest seen in the stage.
+            A stalled solver (an estimate that stops changing because the iterate
+            stopped moving) does not pass. Gradients zeroed in place after
+            :meth:`step` do no harm; after a direct step of the base optimizer they
+            would read as stationary, so leave them (or set them to ``None``: then,
+            without gradients, a stage ends only by ``max_stage_iterations``, and a
+            warning says so).
         max_stage_iterations: End a stage after this many outer iterations
-            whatever the evidence: an int, or one per level (for inexact inner
-            solves, which never settle to ``tol``). A level whose stage ended so
-            reads "not settled" in the report, with the estimate's last change and
-            the gradient's ratio, which say how far from settled it was.
+            whatever the evidence: an int, or one per level. Inexact inner solves
+            (a few steps of SGD or Adam) never settle to ``tol``: give them a cap
+            (a stage that runs :data:`STALL_WARNING` outer iterations without one
+            warns). A level whose stage ended on its cap reads "not settled" in
+            the report; :attr:`capped` gives the estimate's last change and the
+            gradient's ratio to its largest, which say how far from settled it was.
         **kwargs: As for :class:`~lexalm.HierarchicalALM` (``device``,
             ``multipliers``, ``feasibility_tol``, ``check_values``).
 
@@ -166,7 +188,7 @@ class StagedALM(HierarchicalALM):
         self._stage = 0
         self._stage_ends: list[int] = []
         self._progress = _Progress()  # the evidence gathered in the current stage
-        self._capped: dict[int, tuple[float, float]] = {}  # level -> (last change, gradient ratio) at a cap's end
+        self._capped: dict[int, Capped] = {}  # the levels whose stage ended on its cap
         self._shifts = {b.name: MultiplierTable(b, self._device, "shifts") for b in self.blocks}  # frozen shifts ŝ
         self._estimates = {b.name: MultiplierTable(b, self._device, "estimates") for b in self.blocks}  # the stage's
 
@@ -180,6 +202,19 @@ class StagedALM(HierarchicalALM):
     def stage_ends(self) -> list[int]:
         """The outer iteration at which each finished stage ended."""
         return list(self._stage_ends)
+
+    @property
+    def capped(self) -> dict[int, Capped]:
+        """The levels whose stage ended on ``max_stage_iterations``, and how far from settled each was."""
+        return dict(self._capped)
+
+    def step(self, closure: Callable[[], Any] | None = None) -> Any:
+        """One step of the base optimizer; the parameters' gradient norm then is the stage's stationarity figure
+        (kept as a tensor: read at the outer update, no host synchronization here)."""
+        loss = super().step(closure)
+        params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
+        self._progress.step_grad = grad_sq_norm(params) if params else None
+        return loss
 
     def shift(self, name: str) -> Tensor:
         """A block's frozen shift :math:`\\hat s` (zeros until its level's stage ends), in the block's shape."""
@@ -222,11 +257,12 @@ class StagedALM(HierarchicalALM):
                 s = self._shifts[name].gather(rows)
                 new = F.multiplier_update(c - s, lam, gamma, block.cone)
                 left = F.shift_estimate(c - s, lam, gamma, block.cone)  # what the shifted constraint still misses
-                return ChunkResult(rows.index, new, RowStats.of(violation, s + left), gap=_max_abs(left))
+                return ChunkResult(rows.index, new, RowStats.of(violation, s + left), gap=_row_max_abs(left))
             if level == self._stage:
                 estimate = violation.to(block.dtype, copy=True)  # as the table keeps it (never the user's tensor)
-                estimated = self.outer_iteration > self._stage_start()  # an earlier outer update of this stage left one
-                change = _max_abs(estimate - self._estimates[name].gather(rows)) if estimated else math.inf
+                change = _row_max_abs(estimate - self._estimates[name].gather(rows))
+                given = self._progress.given_before(name, rows.index, change.shape[0], change.device)
+                change = torch.where(given, change, torch.full_like(change, math.inf))  # a first estimate: no change
                 return ChunkResult(rows.index, lam, RowStats.of(violation, violation), estimate=estimate, gap=change)
             return ChunkResult(rows.index, lam, RowStats.of(violation, violation))
 
@@ -241,40 +277,54 @@ class StagedALM(HierarchicalALM):
         if self._stage == len(self._levels):
             return
         level = self._levels[self._stage]
-        given = self._progress.see({n: [c.index for c in results[n] if c.multipliers.numel()] for n in level},
-                                   {n: table_shape(self._blocks[n], self._tables[n].shape) for n in level})  # fmt: skip
-        worst = max((c.gap for chunks in results.values() for c in chunks if c.gap is not None), default=math.inf)
-        grad = self._gradient()
-        evidence = self._progress.record(worst <= self.tol and given, grad, self.grad_tol)
+        gaps = {n: [c for c in chunks if c.gap is not None] for n, chunks in results.items()}
+        above = [c.gap.amax() for n, chunks in gaps.items() if self._level_of[n] < self._stage for c in chunks
+                 if c.gap.numel()]  # fmt: skip
+        missing = float(torch.stack(above).amax()) if above else 0.0  # what the shifted constraints still miss
+        shapes = {n: table_shape(self._blocks[n], self._tables[n].shape) for n in level}  # type: ignore[arg-type]
+        given = self._progress.see({n: [(c.index, c.gap) for c in gaps[n]] for n in level}, shapes, self.tol)
+        empty = all(shape[0] == 0 for shape in shapes.values())  # nothing to find: the stage is over
+        stationary = self._progress.stationary(self._gradient(), self.grad_tol)
+        evidence = empty or (given and self._progress.confirmed_all() and missing <= self.tol and stationary)
         cap = self._caps[self._stage]
-        capped = cap is not None and self.outer_iteration - self._stage_start() >= cap
-        if evidence or capped:
+        ran = self.outer_iteration - self._stage_start()
+        if not evidence and cap is None and ran >= STALL_WARNING:
+            self._progress.warn_once(
+                "stall",
+                f"StagedALM: stage {self._stage} has not settled after {ran} outer iterations (the estimate's change "
+                f"{self._progress.last_change:.3g}, the constraints above missing {missing:.3g}, tol {self.tol:g}); "
+                "inexact inner solves never settle to tol: set max_stage_iterations, or solve the inner problems "
+                "to stationarity",
+            )
+        if evidence or (cap is not None and ran >= cap):
             if not evidence:
-                self._capped[self._stage] = (worst, self._progress.ratio())
+                self._capped[self._stage] = Capped(max(self._progress.last_change, missing), self._progress.ratio())
             for name in level:
                 estimate = self._estimates[name]
-                self._shifts[name].allocate(estimate.shape)  # type: ignore[arg-type]
-                self._shifts[name].write(None, estimate.external().clone())
+                self._shifts[name].allocate(self._tables[name].shape)  # type: ignore[arg-type]
+                if estimate.values is not None:
+                    self._shifts[name].write(None, estimate.external().clone())
                 estimate.clear()
             self._stage += 1
             self._stage_ends.append(self.outer_iteration)
-            self._progress = _Progress()
+            self._progress = _Progress(warned=self._progress.warned & {"gradients"})
 
     def _gradient(self) -> float | None:
-        """The norm of the parameters' gradients now (those of the last inner step's Lagrangian), or None."""
+        """The gradient norm at the last :meth:`step` since the last update, else of the parameters' ``.grad`` now
+        (as a custom solver leaves it); None (with a warning, once) when there is none."""
+        stepped, self._progress.step_grad = self._progress.step_grad, None
+        if stepped is not None:
+            return math.sqrt(float(stepped))
         params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
-        if not params:
-            if not self._progress.warned:
-                warnings.warn(
-                    "StagedALM: the parameters have no gradients at this outer update (zeroed after the last step?);"
-                    " without them a stage cannot tell a settled shift from a stalled solver, and ends only by "
-                    "max_stage_iterations",
-                    RuntimeWarning,
-                    stacklevel=5,
-                )
-                self._progress.warned = True
-            return None
-        return math.sqrt(float(grad_sq_norm(params)))
+        if params:
+            return math.sqrt(float(grad_sq_norm(params)))
+        self._progress.warn_once(
+            "gradients",
+            "StagedALM: the parameters have no gradients at this outer update and no StagedALM.step ran since the "
+            "last one (set to None after the step?); without them a stage cannot tell a settled shift from a "
+            "stalled solver, and ends only by max_stage_iterations",
+        )
+        return None
 
     def _decisions(self) -> list[tuple[Status, Limit, Limit]]:
         """A level whose stage has ended has its frozen shift: infeasible if it is above ``feasibility_tol`` by more
@@ -311,8 +361,10 @@ class StagedALM(HierarchicalALM):
             "stage_ends": list(self._stage_ends),
             "shifts": {n: t.dump() for n, t in self._shifts.items()},
             "estimates": {n: t.dump() for n, t in self._estimates.items()},
-            "evidence": {"calm": self._progress.calm, "grad": self._progress.grad, "grad_max": self._progress.grad_max,
-                         "seen": {n: m.clone() for n, m in self._progress.seen.items()}},
+            "evidence": {"grad": self._progress.grad, "grad_max": self._progress.grad_max,
+                         "last_change": self._progress.last_change, "warned": sorted(self._progress.warned),
+                         "seen": {n: m.clone() for n, m in self._progress.seen.items()},
+                         "confirmed": {n: m.clone() for n, m in self._progress.confirmed.items()}},
             "capped": {str(k): list(v) for k, v in self._capped.items()},
         }  # fmt: skip
         return state
@@ -344,7 +396,7 @@ class StagedALM(HierarchicalALM):
             if set(saved) != set(tables):
                 raise ValueError(f"state dict {key} are for blocks {sorted(saved)}, this StagedALM's: {sorted(tables)}")
             checked[key] = {n: tables[n].check(v) for n, v in saved.items()}
-        progress, capped = self._checked_evidence(stages)
+        progress, capped = self._checked_evidence(state_dict, stage)
         super()._load(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
@@ -352,55 +404,93 @@ class StagedALM(HierarchicalALM):
         self._stage, self._stage_ends = stage, list(ends)
         self._progress, self._capped = progress, capped
 
-    def _checked_evidence(self, stages: Mapping[str, Any]) -> tuple[_Progress, dict[int, tuple[float, float]]]:
-        """The stage's evidence and the capped stages from a state dict (absent before lexalm 0.2: none)."""
+    def _checked_evidence(self, state_dict: Mapping[str, Any], stage: int) -> tuple[_Progress, dict[int, Capped]]:
+        """The stage's evidence and the capped stages from a state dict (absent before lexalm 0.2: none; no
+        confirmed rows before 0.2.1: every row is confirmed again)."""
+        stages = state_dict["stages"]
         ev, capped = stages.get("evidence", {}), stages.get("capped", {})
         try:
-            seen = {str(n): m.cpu().bool().clone() for n, m in dict(ev.get("seen", {})).items()}
-            calm, grad, grad_max = int(ev.get("calm", 0)), ev.get("grad"), float(ev.get("grad_max", 0.0))
-            caps = {int(k): (float(v[0]), float(v[1])) for k, v in dict(capped).items()}
+            masks = {key: {str(n): m for n, m in dict(ev.get(key, {})).items()} for key in ("seen", "confirmed")}
+            grad, grad_max = ev.get("grad"), float(ev.get("grad_max", 0.0))
+            last_change, warned = float(ev.get("last_change", math.inf)), {str(w) for w in ev.get("warned", [])}
+            caps = {int(k): Capped(float(v[0]), float(v[1])) for k, v in dict(capped).items()}
         except (TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"state dict stage evidence is malformed ({err})") from None
-        if not set(seen) <= set(self._blocks) or any(not 0 <= k < len(self._levels) for k in caps):
-            raise ValueError("state dict stage evidence names other blocks or levels")
-        return _Progress(seen, calm, None if grad is None else float(grad), grad_max), caps
+        if any(not 0 <= k < stage for k in caps):
+            raise ValueError(f"state dict marks levels {sorted(caps)} capped; stages before {stage} have ended")
+        level = set(self._levels[stage]) if stage < len(self._levels) else set()
+        multipliers = state_dict.get("multipliers")
+        for key, saved in masks.items():
+            for n, mask in saved.items():
+                lam = multipliers.get(n) if isinstance(multipliers, Mapping) and n in level else None
+                rows = table_shape(self._blocks[n], tuple(lam.shape))[0] if isinstance(lam, Tensor) else None
+                if n not in level or not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape != (rows,):
+                    raise ValueError(
+                        f"state dict stage evidence {key!r} of {n!r} must be a bool tensor of one entry per row of a "
+                        f"block of stage {stage}'s level, got {mask!r:.80}"
+                    )
+        seen, confirmed = ({n: m.cpu().clone() for n, m in masks[key].items()} for key in ("seen", "confirmed"))
+        progress = _Progress(seen, confirmed, None if grad is None else float(grad), grad_max, last_change, warned)
+        return progress, caps
 
 
 @dataclass
 class _Progress:
-    """What a stage has shown so far: the rows of its blocks given, how many updates in a row were calm (every gap
-    within ``tol``), and the gradient norms at its updates."""
+    """What a stage has shown so far: per block, the rows given in it and the rows confirmed (their estimate calm
+    between their last two updates); the gradient norms at its updates; the warnings given."""
 
     seen: dict[str, Tensor] = field(default_factory=dict)
-    calm: int = 0
+    confirmed: dict[str, Tensor] = field(default_factory=dict)
     grad: float | None = None
     grad_max: float = 0.0
-    warned: bool = False
+    last_change: float = math.inf
+    warned: set[str] = field(default_factory=set)
+    step_grad: Tensor | None = None  # the squared gradient norm at the last step since the update (not saved)
 
-    def see(self, given: Mapping[str, list[Tensor | None]], shapes: Mapping[str, tuple[int, ...]]) -> bool:
-        """Mark the rows given; True when this update gave rows and every row has now been given in the stage."""
-        any_rows = False
-        for name, indices in given.items():
-            mask = self.seen.get(name)
-            if mask is None:
-                mask = self.seen[name] = torch.zeros(shapes[name][0], dtype=torch.bool)
-            for index in indices:
-                any_rows = True
-                mask[slice(None) if index is None else index.cpu()] = True
-        return any_rows and all(bool(m.all()) for m in self.seen.values())
+    def given_before(self, name: str, index: Tensor | None, rows: int, device: torch.device) -> Tensor:
+        """Which of the rows (``index``; ``None``: all ``rows``) an earlier update of the stage gave."""
+        mask = self.seen.get(name)
+        if mask is None:
+            return torch.zeros(rows, dtype=torch.bool, device=device)
+        return (mask if index is None else mask[index.cpu()]).to(device)
 
-    def record(self, calm: bool, grad: float | None, grad_tol: float) -> bool:
-        """Take one update's evidence; True when the stage has settled."""
-        self.calm = self.calm + 1 if calm else 0
+    def see(self, given: Mapping[str, list[tuple[Tensor | None, Tensor]]], shapes: Mapping[str, tuple[int, ...]],
+            tol: float) -> bool:  # fmt: skip
+        """Mark the rows given (per chunk: its index and each row's change) and confirm those that changed by at most
+        ``tol``; True when the update gave rows."""
+        changes = []
+        for name, chunks in given.items():
+            seen = self.seen.setdefault(name, torch.zeros(shapes[name][0], dtype=torch.bool))
+            confirmed = self.confirmed.setdefault(name, torch.zeros(shapes[name][0], dtype=torch.bool))
+            for index, change in chunks:
+                at, change = (slice(None) if index is None else index.cpu()), change.cpu()
+                seen[at] = True
+                confirmed[at] = change <= tol
+                if change.numel():
+                    changes.append(change.amax())
+        if changes:
+            self.last_change = float(torch.stack(changes).amax())
+        return bool(changes)
+
+    def confirmed_all(self) -> bool:
+        return all(bool(m.all()) for m in self.confirmed.values())
+
+    def stationary(self, grad: float | None, grad_tol: float) -> bool:
+        """Take one update's gradient norm; whether the inner solve ended stationary."""
         self.grad = grad
         if grad is not None:
             self.grad_max = max(self.grad_max, grad)
-        stationary = grad is not None and (grad <= grad_tol or grad <= 1e-3 * self.grad_max)
-        return self.calm >= 1 and stationary
+        return grad is not None and (grad <= grad_tol or grad <= 1e-3 * self.grad_max)
 
     def ratio(self) -> float:
         return math.nan if self.grad is None or self.grad_max == 0 else self.grad / self.grad_max
 
+    def warn_once(self, kind: str, message: str, category: type[Warning] = RuntimeWarning) -> None:
+        if kind not in self.warned:
+            warnings.warn(message, category, stacklevel=caller_level())
+            self.warned.add(kind)
 
-def _max_abs(t: Tensor) -> float:
-    return float(t.abs().max()) if t.numel() else 0.0
+
+def _row_max_abs(t: Tensor) -> Tensor:
+    """Each row's largest absolute entry (shape ``(R, ...)`` to ``(R,)``)."""
+    return t.abs() if t.ndim == 1 else t.abs().flatten(1).amax(dim=1)

@@ -57,6 +57,7 @@ Status = Literal["feasible", "infeasible", "not settled", "unknown"]
 SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
 MIN_POINTS = 3  # for a fit
 VERDICT_POINTS = 5  # for a verdict: a window of fewer points can follow the law's early transient
+DISTINCT = 1e-3  # a fit's column must differ from the span of the columns before it by this part of its norm
 
 
 @dataclass(frozen=True)
@@ -97,10 +98,11 @@ class Limit:
 def limit(rates: Sequence[Sequence[float]], y: Sequence[float]) -> Limit:
     r"""The limit of ``y`` as every rate tends to 0: least squares :math:`y \approx a + \sum_k b_k x_k + c\,x_1^2`.
 
-    Columns that the points cannot tell apart from others (rates proportional to each other) are dropped by the
-    pseudo-inverse; the quadratic term of the first rate comes in from two points of slack on. Never below 0.
-    When no rate changes over the points, the limit is the last value and its uncertainty the points' spread
-    (has the value stopped changing?).
+    A column enters only if the points tell it apart from the columns before it (the intercept first): its part
+    outside their span is more than :data:`DISTINCT` of its norm. A rate that barely moves over the points, or one
+    proportional to another, is left out, so the intercept is never traded against a near-constant column. The
+    quadratic term of the first rate comes in from two points of slack on. Never below 0. When no rate enters,
+    the limit is the last value and its uncertainty the points' spread (has the value stopped changing?).
 
     Example:
         >>> from lexalm.status import limit
@@ -112,25 +114,31 @@ def limit(rates: Sequence[Sequence[float]], y: Sequence[float]) -> Limit:
     if n < MIN_POINTS:
         return Limit(max(y[-1], 0.0) if n else math.nan, math.inf)
     x = torch.tensor([list(r) for r in rates], dtype=torch.float64)
-    scale = x.abs().amax(dim=0).clamp_min(1e-300)
-    u = x / scale  # well-scaled columns in [0, 1]
-    moving = (u.amax(dim=0) - u.amin(dim=0)) > 1e-9
-    if not bool(moving.any()):
+    u = x / x.abs().amax(dim=0).clamp_min(1e-300)  # well-scaled columns in [-1, 1]
+    candidates = [*u.T]
+    if candidates and n >= len(candidates) + 4:
+        candidates.append(u[:, 0] ** 2)
+    columns = [torch.ones(n, dtype=torch.float64)]
+    for c in candidates:
+        q, _ = torch.linalg.qr(torch.stack(columns, dim=1))
+        if float((c - q @ (q.T @ c)).norm()) > DISTINCT * float(c.norm()):
+            columns.append(c)
+    if len(columns) == 1:
         return Limit(max(y[-1], 0.0), max(abs(yi - y[-1]) for yi in y))
-    u = u[:, moving]
-    columns = [torch.ones(n, dtype=torch.float64), *u.T]
-    if n >= len(columns) + 3:
-        columns.append(u[:, 0] ** 2)
     A = torch.stack(columns, dim=1)
     yt = torch.tensor(list(y), dtype=torch.float64)
-    gram = torch.linalg.pinv(A.T @ A, rtol=1e-10, hermitian=True)
-    coef = gram @ (A.T @ yt)
-    rank = int(torch.linalg.matrix_rank(A, rtol=1e-10))
-    resid = float((yt - A @ coef).square().sum())
-    sigma2 = resid / (n - rank) if n > rank else math.inf
-    se = math.sqrt(max(sigma2 * float(gram[0, 0]), 0.0))
+    value, se = _fit(A, yt)
     floor = 1e-12 * max(abs(v) for v in y)  # rounding: exact fits stay exact
-    return Limit(max(float(coef[0]), 0.0), SPREAD * se + floor)
+    return Limit(max(value, 0.0), SPREAD * se + floor)
+
+
+def _fit(A: torch.Tensor, y: torch.Tensor) -> tuple[float, float]:
+    """Least squares on full-rank ``A``: the intercept and its standard error."""
+    inverse = torch.linalg.inv(A.T @ A)
+    coef = inverse @ (A.T @ y)
+    dof = A.shape[0] - A.shape[1]
+    sigma2 = float((y - A @ coef).square().sum()) / dof if dof > 0 else math.inf
+    return float(coef[0]), math.sqrt(max(sigma2 * float(inverse[0, 0]), 0.0))
 
 
 def window(points: Sequence[Point]) -> Sequence[Point]:

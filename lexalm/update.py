@@ -31,15 +31,16 @@ class ChunkResult:
         stats: Their report figures.
         estimate: What a variant keeps of the rows besides (:class:`~lexalm.StagedALM`: the stage's shift
             estimate), or ``None``.
-        gap: A variant's per-chunk convergence figure (:class:`~lexalm.StagedALM`: how far the chunk's shifted
-            constraints or shift estimate are from settled; max over rows), or ``None``.
+        gap: A variant's convergence figure per row of the chunk (:class:`~lexalm.StagedALM`: how far each row's
+            shifted constraint or shift estimate is from settled, max abs; ``inf`` for a first estimate), or
+            ``None``.
     """
 
     index: Tensor | None
     multipliers: Tensor
     stats: RowStats
     estimate: Tensor | None = None
-    gap: float | None = None
+    gap: Tensor | None = None
 
 
 @dataclass

@@ -9,14 +9,17 @@ A block's ``reduction`` scales its rows (with :math:`N_b` the block's rows and
 ========== ================================ ==========================================
 reduction  a row's weight                   for
 ========== ================================ ==========================================
-uniform    :math:`\gamma / N`               the default: every row of every block alike,
-                                            so levels compare as their schedules say
-mean       :math:`\gamma / N_b`             a block averaged on its own (its rows weigh
-                                            more the fewer they are)
+mean       :math:`\gamma / N_b`             the default: a block averaged on its own (its
+                                            rows weigh more the fewer they are; the
+                                            default penalties make up for it, see
+                                            :func:`level_factors`)
+uniform    :math:`\gamma / N`               every row of every block alike, so levels
+                                            compare as their schedules say
 sum        :math:`\gamma`                   the paper's formula as written
 ========== ================================ ==========================================
 
-For a single block ``uniform`` and ``mean`` coincide. With rows given by index (a
+For a single block ``uniform`` and ``mean`` coincide. A block of no rows (shape
+``(0, ...)``) weighs nothing and takes no part in the comparisons below. With rows given by index (a
 minibatch of :math:`R` of them, a uniform sample of the block's rows), the block's
 term is an unbiased estimate of its full term: the mean over the :math:`R` rows
 times :math:`N_b/N` under ``uniform``, the mean under ``mean``, the sum times
@@ -26,6 +29,7 @@ multiplier update uses.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 
 from .block import ConstraintBlock
@@ -64,7 +68,9 @@ def row_weight(block: ConstraintBlock, penalty: float, rows: int, reference: int
 
 
 def level_factors(
-    levels: Sequence[Sequence[str]], blocks: Mapping[str, ConstraintBlock], rows: Mapping[str, int]
+    levels: Sequence[Sequence[str]],
+    blocks: Mapping[str, ConstraintBlock],
+    rows: Mapping[str, int],
 ) -> list[float]:
     r"""The factor on each level's default penalty that keeps a row from outweighing a row of the level above.
 
@@ -72,9 +78,11 @@ def level_factors(
     :math:`m_0 = 1` and each level below :math:`m_{p+1} = m_p\min(1, \min_{b\in p} s_b / \max_{b'\in p+1} s_{b'})`:
     then a row's weight on a level over a row's weight on the level above is at most the ratio of their
     schedules, whatever the blocks' row counts. Only lower levels are scaled, and only down: no block ever
-    weighs more than its own reduction gives it, so an optimizer and a learning rate that are stable for each
-    block alone stay stable. Under ``"mean"``, a level of 26 rows below a level of 201 gets 26/201 of its
-    schedule (its rows then weigh what a row above weighs, times the schedules' ratio).
+    weighs more than its own reduction gives it. Under ``"mean"``, a level of 26 rows below a level of 201 gets
+    26/201 of its schedule (its rows then weigh what a row above weighs, times the schedules' ratio).
+
+    Blocks of no rows are left out (a level of none passes its factor on). A level of given penalties passes
+    its factor on too (it is not applied there): the levels below it only get lighter, never inverted by it.
 
     Example:
         >>> from lexalm import ConstraintBlock, cones
@@ -84,12 +92,14 @@ def level_factors(
         >>> [round(m, 4) for m in level_factors([["cap"], ["floor"]], blocks, {"cap": 201, "floor": 26})]
         [1.0, 0.1294]
     """
-    reference = max(1, *rows.values())
-    unit = {n: row_weight(blocks[n], 1.0, rows[n], reference) for level in levels for n in level}
+    unit = _weights(levels, blocks, dict.fromkeys(rows, 1.0), rows)
     out = [1.0] * len(levels)
-    for p in range(len(levels) - 1):
-        above, here = min(unit[n] for n in levels[p]), max(unit[n] for n in levels[p + 1])
-        out[p + 1] = out[p] * min(1.0, above / here if here > 0 else 1.0)
+    above: tuple[float, float] | None = None  # the nearest level above with rows: its lightest row, its factor
+    for p, here in enumerate(unit):
+        if above is not None:
+            out[p] = above[1] * (min(1.0, above[0] / max(here.values())) if here else 1.0)
+        if here:
+            above = (min(here.values()), out[p])
     return out
 
 
@@ -103,14 +113,16 @@ def level_rates(
 
     A level's rates: the ratio of a row's largest weight on the level below to a row's smallest weight on this one
     (its lag behind the level below) and the same ratio from the level above (the lag of the level above, which
-    moves this one's residual), for the neighbours it has; none for a single level.
+    moves this one's residual), for the neighbours it has among the levels with rows; none for a single level.
     """
-    reference = max(1, *rows.values())
-    weights = [[row_weight(blocks[n], penalties[n], rows[n], reference) for n in level] for level in levels]
-    ratio = [max(weights[k + 1]) / min(weights[k]) for k in range(len(levels) - 1)]
-    return [
-        tuple(([ratio[k]] if k < len(ratio) else []) + ([ratio[k - 1]] if k > 0 else [])) for k in range(len(levels))
-    ]
+    weights = _weights(levels, blocks, penalties, rows)
+    live = [k for k, w in enumerate(weights) if w]
+    out: list[tuple[float, ...]] = [() for _ in levels]
+    for k, j in itertools.pairwise(live):  # a level, and the next one with rows below it
+        r = max(weights[j].values()) / min(weights[k].values())
+        out[k] = (r, *out[k])  # to the level below first
+        out[j] = (*out[j], r)
+    return out
 
 
 def inversions(
@@ -121,8 +133,9 @@ def inversions(
     horizon: int = 10_000,
     allowed: int = 3,
 ) -> list[str]:
-    """Successive levels whose row weights are inverted (a row below weighs more than a row above) for more than
-    ``allowed`` outer iterations within ``horizon``; one message per pair, saying which blocks and until when.
+    """Successive levels (among those with rows) whose row weights are inverted (a row below weighs more than a row
+    above) at an outer iteration past the first ``allowed`` within ``horizon``; one message per pair, saying which
+    blocks and until when.
 
     Example:
         >>> from lexalm import ConstraintBlock, cones, schedules
@@ -135,29 +148,41 @@ def inversions(
         >>> print(inversions([["cap"], ["floor"]], blocks, sched, {"cap": 201, "floor": 1})[0])  # doctest: +ELLIPSIS
         levels 0 and 1: a row of 'floor' (1 row, reduction 'mean') weighs more than a row of 'cap' (201 rows, ...
     """
-    reference = max(1, *rows.values())
+    # per outer iteration and level: (its lightest row's weight, block), (its heaviest row's weight, block)
+    extremes = []
+    for i in range(horizon):
+        at = {n: penalty_at(s, i, n) for n, s in schedules.items()}
+        weights = [w for w in _weights(levels, blocks, at, rows) if w]
+        extremes.append([(min((v, n) for n, v in w.items()), max((v, n) for n, v in w.items())) for w in weights])
+    live = [k for k, level in enumerate(levels) if any(rows[n] > 0 for n in level)]
     out = []
-    for p in range(len(levels) - 1):
-        last, worst = -1, None
-        for i in range(horizon):
-            high = {n: row_weight(blocks[n], penalty_at(schedules[n], i, n), rows[n], reference) for n in levels[p]}
-            low = {n: row_weight(blocks[n], penalty_at(schedules[n], i, n), rows[n], reference) for n in levels[p + 1]}
-            h, lo = min(high, key=high.__getitem__), max(low, key=low.__getitem__)
-            if low[lo] >= high[h]:
-                last = i
-                worst = worst or (lo, h, low[lo] / high[h])
-        if last >= allowed and worst is not None:
-            lo, h, ratio = worst
-            until = (
-                f"until outer iteration {last + 1}" if last < horizon - 1 else f"for all {horizon} iterations checked"
-            )
-            out.append(
-                f"levels {p} and {p + 1}: a row of {lo!r} ({_rows(rows[lo])}, reduction {blocks[lo].reduction!r}) "
-                f"weighs more than a row of {h!r} ({_rows(rows[h])}, reduction {blocks[h].reduction!r}) {until} "
-                f"({ratio:.3g} times as much at first): the lower level outweighs the higher one; use "
-                "reduction='uniform' (the default) or penalties that fall faster below"
-            )
+    for q, (p, below) in enumerate(itertools.pairwise(live)):
+        inverted = [(i, e[q][0], e[q + 1][1]) for i, e in enumerate(extremes) if e[q + 1][1][0] >= e[q][0][0]]
+        if not inverted or inverted[-1][0] < allowed:
+            continue
+        last = inverted[-1][0]
+        _, (high, h), (low, lo) = inverted[0]
+        until = f"until outer iteration {last + 1}" if last < horizon - 1 else f"for all {horizon} iterations checked"
+        out.append(
+            f"levels {p} and {below}: a row of {lo!r} ({_rows(rows[lo])}, reduction {blocks[lo].reduction!r}) "
+            f"weighs more than a row of {h!r} ({_rows(rows[h])}, reduction {blocks[h].reduction!r}) {until} "
+            f"({low / high:.3g} times as much at first): the lower level outweighs the higher one; use "
+            "reduction='uniform' or penalties that fall faster below"
+        )
     return out
+
+
+def _weights(
+    levels: Sequence[Sequence[str]],
+    blocks: Mapping[str, ConstraintBlock],
+    penalties: Mapping[str, float],
+    rows: Mapping[str, int],
+) -> list[dict[str, float]]:
+    """Each level's blocks with rows, and the weight of one of their rows at ``penalties``."""
+    reference = max(1, *rows.values())
+    return [
+        {n: row_weight(blocks[n], penalties[n], rows[n], reference) for n in level if rows[n] > 0} for level in levels
+    ]
 
 
 def _rows(n: int) -> str:

@@ -145,6 +145,15 @@ def outcome(problem: Problem, reports: list) -> dict:
         "above": max(last.levels[j].violation_max for j in range(k)),
         "shift_error": last.levels[k].shift_norm / problem.shift - 1,
         "statuses": statuses[-1],
-        "right": statuses[-1] == truth,
+        "verdict": _verdict(statuses[-1], truth),
         "changes_after_10": changes,
     }
+
+
+def _verdict(statuses: list[str], truth: list[str]) -> str:
+    """right: every status is the truth's; wrong: a definite status (feasible, infeasible) that is not; else
+    undecided (a level reads not settled)."""
+    if statuses == truth:
+        return "right"
+    definite = ("feasible", "infeasible")
+    return "wrong" if any(s in definite and s != t for s, t in zip(statuses, truth, strict=True)) else "undecided"

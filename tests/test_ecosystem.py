@@ -31,10 +31,14 @@ def _problem():
     net = torch.nn.Linear(3, 1)
     x = torch.randn(64, 3)
     y = x.sum(1)
-    alm = HierarchicalALM(torch.optim.SGD(net.parameters(), lr=0.01), [
-        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(64,), penalty=schedules.Polynomial(15.0, 1)),
-        ConstraintBlock("mean", cones.Zero(), priority=1, shape=(1,), penalty=schedules.Harmonic(5.0)),
-    ])  # fmt: skip
+    alm = HierarchicalALM(
+        torch.optim.SGD(net.parameters(), lr=0.01),
+        [
+            ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(64,), penalty=schedules.Polynomial(15.0, 1)),
+            ConstraintBlock("mean", cones.Zero(), priority=1, shape=(1,), penalty=schedules.Harmonic(5.0)),
+        ],
+        check_schedules=False,
+    )  # fmt: skip  (their inversion for 3 iterations is not what is tested here)
 
     def loss(idx):
         pred = net(x[idx]).squeeze(-1)

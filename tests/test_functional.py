@@ -31,7 +31,7 @@ def test_gradient_is_gamma_times_displacement_for_every_cone():
             torch.randn(shape, generator=g, dtype=torch.float64), torch.zeros(shape, dtype=torch.float64), 1.0, cone
         )
         F.penalty_term(c, lam, 3.0, cone).backward()
-        d = F.displacement(c.detach(), lam, 3.0, cone)
+        d = F.penalized_displacement(c.detach(), lam, 3.0, cone)
         assert torch.allclose(c.grad, 3.0 * d, atol=1e-12), cone
         value = 1.5 * d.square().sum() - lam.square().sum() / 6
         assert torch.isclose(F.penalty_term(c.detach(), lam, 3.0, cone), value), cone

@@ -9,11 +9,12 @@ import copy
 import io
 import math
 import pickle
+import warnings
 
 import pytest
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
+from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, StagedALM, cones, schedules
 
 F64 = torch.float64
 
@@ -521,3 +522,38 @@ def test_report_figures_do_not_overflow_float32():
                           [ConstraintBlock("a", cones.Nonpositive(), shape=(4,), penalty=1e-12)])  # fmt: skip
     alm.update_multipliers({"a": torch.full((4,), 2e19)})
     assert alm.report().block("a").violation_norm == pytest.approx(4e19, rel=1e-5)
+
+
+def test_a_load_whose_warning_is_an_error_writes_nothing():
+    """Given penalties that invert the levels warn at the first settling. Under warnings-as-errors a load into a
+    fresh ALM raised after the base optimizer's state was loaded (the tables empty, the counter 0); the warning
+    now comes before any write."""
+
+    def make():
+        x = torch.zeros(1, requires_grad=True)
+        return x, HierarchicalALM(torch.optim.Adam([x], lr=0.1), [
+            ConstraintBlock("cap", cones.Nonpositive(), priority=0, penalty=15.0),
+            ConstraintBlock("floor", cones.Nonnegative(), priority=1, penalty=schedules.Harmonic(5.0))])  # fmt: skip
+
+    def res(x):
+        return {"cap": x.expand(201) - 1, "floor": x.reshape(1) - 2}
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        x, alm = make()
+        alm.zero_grad()
+        alm.lagrangian(x.sum(), res(x)).backward()
+        alm.step()
+        alm.update_multipliers(res(x.detach()))
+        state = alm.state_dict()
+    _, fresh = make()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ScheduleWarning):
+            fresh.load_state_dict(state)
+    assert fresh.optimizer.state_dict()["state"] == {} and fresh.outer_iteration == 0
+    with pytest.raises(RuntimeError, match="shape is not known yet"):
+        fresh.multipliers("cap")
+    with pytest.warns(ScheduleWarning):
+        fresh.load_state_dict(state)
+    assert fresh.outer_iteration == 1

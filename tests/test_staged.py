@@ -8,6 +8,7 @@ of ``problems.py`` (hand-derived, cross-checked by cvxpy in test_convergence.py)
 from __future__ import annotations
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -282,7 +283,11 @@ def test_inexact_inner_solves_never_present_a_wrong_shift_as_settled(optimizer, 
     """Case 7, 100 outer iterations: the low level's shift is within 1e-2 of (2, 0), or the report says it is not
     settled. (Before: the first two ended stage 1 after 2 outer iterations on an estimate that barely moved, froze
     shifts of (2.9988, 3.9992) and (2.93, 3.95), and the report called the level infeasible by 4.999.)"""
-    alm = _case7_run(optimizer, steps, **kw)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        alm = _case7_run(optimizer, steps, **kw)
+    stalled = [w for w in caught if "has not settled after" in str(w.message)]
+    assert bool(stalled) == (alm.stage < 2 and "max_stage_iterations" not in kw)  # an endless stage says so
     rep = alm.report()
     assert str(rep).startswith("StagedALM report")
     right = alm.stage == 2 and float((alm.shift("b1") - torch.tensor([2.0, 0.0], dtype=F64)).abs().max()) <= 1e-2
@@ -338,3 +343,126 @@ def test_without_gradients_stages_end_only_on_their_cap_and_say_so():
             alm.update_multipliers({"a": torch.zeros(1), "b": torch.ones(1)})
     assert alm.stage_ends == [3]
     assert alm.report().levels[0].status == "not settled"  # frozen on the cap
+
+
+# ---------------------------------------------------------------- the review's cases (each failed before its fix)
+def _two_level(x, lr=None, n=12, zero_in_place=False, blocks=None, res=None):
+    """x0 + x1 >= 2 over x0 + x1 <= 0, objective 0.5||x - (1, 2)||^2 (float64): the answer is (0.5, 1.5), the low
+    level's shift 2. LBFGS inner solves (closure), or two SGD steps of ``lr``."""
+    target = torch.tensor([1.0, 2.0], dtype=F64)
+    blocks = blocks or [ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=F64),
+                        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(1,), dtype=F64)]  # fmt: skip
+    res = res or (lambda x: {"high": (x[0] + x[1] - 2).reshape(1), "low": (x[0] + x[1]).reshape(1)})
+    opt = (torch.optim.LBFGS([x], max_iter=100, line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+                             tolerance_change=1e-15) if lr is None else torch.optim.SGD([x], lr=lr))  # fmt: skip
+    alm = StagedALM(opt, blocks)
+
+    def closure():
+        alm.zero_grad()
+        loss = alm.lagrangian(0.5 * (x - target).square().sum(), res(x))
+        loss.backward()
+        return loss
+
+    for _ in range(n):
+        if lr is None:
+            alm.step(closure)
+        else:
+            for _ in range(2):
+                closure()
+                alm.step()
+        if zero_in_place:
+            alm.optimizer.zero_grad(set_to_none=False)
+        alm.update_multipliers(res(x.detach()))
+    return alm
+
+
+def test_a_level_of_no_rows_ends_its_stage_at_once():
+    """A middle level whose only block has shape (0,): nothing to find. Before, its stage never ended."""
+    x = torch.tensor([1.0, 2.0], dtype=F64, requires_grad=True)
+    blocks = [ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=F64),
+              ConstraintBlock("empty", cones.Nonpositive(), priority=1, shape=(0,), dtype=F64),
+              ConstraintBlock("low", cones.Nonpositive(), priority=2, shape=(1,), dtype=F64)]  # fmt: skip
+    res = lambda x: {"high": (x[0] + x[1] - 2).reshape(1), "empty": x.new_zeros(0), "low": (x[0] + x[1]).reshape(1)}  # noqa: E731
+    alm = _two_level(x, n=30, blocks=blocks, res=res)
+    assert alm.stage == 3 and alm.stage_ends[1] == alm.stage_ends[0] + 1, alm.stage_ends
+    assert torch.allclose(x.detach(), torch.tensor([0.5, 1.5], dtype=F64), atol=1e-6)
+    assert alm.shift("empty").shape == (0,)
+
+
+def test_gradients_zeroed_in_place_after_the_step_do_not_read_as_stationary():
+    """SGD at lr 1e-13 (stalled: x stays at (1, 2), the low level's estimate 3 where the answer is 2), gradients
+    zeroed in place after each step. Before, the zeros read as stationary: stage 1 ended and froze 3."""
+    x = torch.tensor([1.0, 2.0], dtype=F64, requires_grad=True)
+    alm = _two_level(x, lr=1e-13, n=6, zero_in_place=True)
+    assert alm.stage == 1  # stage 0 is solved where it starts (its distance and gradient are 0)
+    assert alm.report().levels[1].status == "not settled"
+
+
+def test_with_minibatches_every_row_is_confirmed_before_its_stage_ends():
+    """Rows 0-1 and 2-3 given in turns; rows 2-3 given once: their single estimate is not evidence. Before, the
+    stage ended at the third update (rows 0-1 calm, every row seen) with rows 2-3 never confirmed."""
+    x = torch.zeros(4, dtype=F64, requires_grad=True)
+    alm = StagedALM(torch.optim.SGD([x], lr=0.0), [
+        ConstraintBlock("hi", cones.Nonpositive(), priority=0, shape=(4,), dtype=F64),
+        ConstraintBlock("lo", cones.Nonpositive(), priority=1, shape=(4,), dtype=F64)])  # fmt: skip
+    x.grad = torch.zeros(4, dtype=F64)  # stationary (a custom solver's gradient at its answer)
+    empty = (torch.zeros(0, dtype=F64), torch.zeros(0, dtype=torch.long))
+    first, second = torch.tensor([0, 1]), torch.tensor([2, 3])
+    ones = torch.ones(2, dtype=F64)
+    alm.update_multipliers({"hi": (ones, first), "lo": empty})
+    alm.update_multipliers({"hi": (ones, second), "lo": empty})
+    alm.update_multipliers({"hi": (ones, first), "lo": empty})
+    assert alm.stage == 0
+    state = alm.state_dict()
+    alm.update_multipliers({"hi": (5 * ones, second), "lo": empty})  # rows 2-3 moved: not confirmed
+    assert alm.stage == 0
+    alm.update_multipliers({"hi": (5 * ones, second), "lo": empty})  # now they are
+    assert alm.stage == 1 and alm.shift("hi").tolist() == [1.0, 1.0, 5.0, 5.0]
+    # the evidence is in the checkpoint: a resumed run ends the stage at the same update
+    y = torch.zeros(4, dtype=F64, requires_grad=True)
+    resumed = StagedALM(torch.optim.SGD([y], lr=0.0), [
+        ConstraintBlock("hi", cones.Nonpositive(), priority=0, shape=(4,), dtype=F64),
+        ConstraintBlock("lo", cones.Nonpositive(), priority=1, shape=(4,), dtype=F64)])  # fmt: skip
+    resumed.load_state_dict(state)
+    y.grad = torch.zeros(4, dtype=F64)
+    for _ in range(2):
+        resumed.update_multipliers({"hi": (5 * ones, second), "lo": empty})
+    assert resumed.stage_ends == alm.stage_ends
+    evidence = {**state["stages"]["evidence"], "seen": {"hi": torch.ones(3, dtype=torch.bool)}}  # 3 of 4 rows
+    bad = {**state, "stages": {**state["stages"], "evidence": evidence}}
+    fresh = StagedALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0), [
+        ConstraintBlock("hi", cones.Nonpositive(), priority=0, shape=(4,), dtype=F64),
+        ConstraintBlock("lo", cones.Nonpositive(), priority=1, shape=(4,), dtype=F64)])  # fmt: skip
+    with pytest.raises(ValueError, match="'seen' of 'hi' must be a bool tensor of one entry per row"):
+        fresh.load_state_dict(bad)
+    assert fresh.outer_iteration == 0 and fresh.stage == 0
+
+
+def test_a_stage_without_a_cap_that_never_settles_says_so_and_a_capped_one_says_how_far():
+    """lr 0: the iterate never moves, stage 1 never settles. Without a cap: a warning after STALL_WARNING outer
+    iterations (before, silence forever). With a cap: the stage ends, reads not settled, and ``capped`` gives the
+    estimate's last change (0: it stopped moving) and the gradient's ratio (1: no progress at all)."""
+    from lexalm.staged import STALL_WARNING
+
+    case = CASE["7"]
+
+    def run(outer, **kw):
+        x = torch.tensor(case.c, dtype=F64, requires_grad=True)
+        alm = StagedALM(torch.optim.SGD([x], lr=0.0), [
+            ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+            for k, b in enumerate(case.blocks)], **kw)  # fmt: skip
+        from problems import residuals
+
+        for _ in range(outer):
+            alm.zero_grad()
+            alm.lagrangian(objective(case, x), residuals(case, x)).backward()
+            alm.step()
+            alm.update_multipliers(residuals(case, x.detach()))
+        return alm
+
+    with pytest.warns(RuntimeWarning, match=f"stage 1 has not settled after {STALL_WARNING} outer iterations"):
+        assert run(STALL_WARNING + 2).stage == 1
+    capped = run(10, max_stage_iterations=5)
+    assert capped.stage == 2 and set(capped.capped) == {1}
+    assert capped.capped[1].change == 0.0 and capped.capped[1].gradient_ratio == pytest.approx(1.0)
+    assert capped.report().levels[1].status == "not settled"

@@ -63,7 +63,8 @@ def test_the_history_kept_is_bounded_and_covers_the_last_half():
 
 
 @pytest.mark.parametrize("case", [*CASES, soc_ball_case()], ids=lambda c: c.name)
-def test_reference_cases_with_exact_inner_solves_read_right_from_iteration_10(case):
+def test_reference_cases_with_exact_inner_solves_read_right_from_iteration_8(case):
+    """From the first iteration with five points in the window (the rule's minimum for a verdict) on."""
     x = torch.tensor(case.c, dtype=torch.float64).requires_grad_(True)
     alm = make_alm(case, x, None)  # the default schedules
     statuses = []
@@ -74,7 +75,7 @@ def test_reference_cases_with_exact_inner_solves_read_right_from_iteration_10(ca
     truth = ["feasible" if r == 0 else "infeasible" for r in case.residuals]
     for k, want in enumerate(truth):
         first = first_correct([s[k] for s in statuses], want)
-        assert first is not None and first <= 10, (k, want, [s[k] for s in statuses])
+        assert first is not None and first <= 8, (k, want, [s[k] for s in statuses])
     limits = alm.report().levels
     for k, want in enumerate(case.residuals):  # the limit shift of an infeasible level is its optimal violation
         if want > 0 and len([b for b in case.blocks if b.level == k]) == 1 and case.blocks[0].cone.event_ndim == 0:
@@ -89,14 +90,14 @@ def _max_row(case, k):
 
 
 @pytest.mark.parametrize("T", [1.0, 100.0])
-def test_the_two_interval_problem_reads_right_from_iteration_10(T):
-    """x <= 0 over x >= T: level 0 feasible (its violation is still ~T/(3(i+1)^2) at i = 10), level 1 infeasible
+def test_the_two_interval_problem_reads_right_from_iteration_8(T):
+    """x <= 0 over x >= T: level 0 feasible (its violation is still ~T/(3(i+1)^3) at i = 8), level 1 infeasible
     by T. The old rule (largest shift > tol) called level 0 infeasible until i = 334 (T = 1) and i ~ 33,000
     (T = 100) with the paper's schedule."""
     _, reports = interval_run(T, 40)
     for k, want in enumerate(["feasible", "infeasible"]):
         first = first_correct([r.levels[k].status for r in reports], want)
-        assert first is not None and first <= 10, [r.levels[k].status for r in reports]
+        assert first is not None and first <= 8, [r.levels[k].status for r in reports]
     assert reports[-1].levels[1].shift_limit == pytest.approx(T, rel=1e-3)
 
 
@@ -113,3 +114,23 @@ def test_unknown_before_any_update_and_for_a_level_given_no_rows():
     rep = alm.report()
     assert rep.levels[1].status == "unknown" and "no rows at the last update" in str(rep)
     assert rep.levels[0].status == "infeasible"  # a constant violation of 1 that the update cannot move
+
+
+def test_a_rate_that_barely_moves_is_not_traded_against_the_limit():
+    """A rate that changes by 1e-6 over the window (one early point before a schedule's cap) and a shift that sits
+    at 2: the limit is 2. Before, the pseudo-inverse split the intercept with the near-constant column and gave
+    0.667 +- 0.0002: a confident wrong limit."""
+    x = [[1.0 + 1e-6]] + [[1.0]] * 7
+    y = [2.0, 2.001, 1.999, 2.0, 2.0005, 1.9995, 2.0, 2.0]
+    lim = limit(x, y)
+    assert lim.lower <= 2.0 <= lim.upper and lim.error < 0.01
+    # and a rate that moves is still fitted: y = 2 + 3x over x in [0.5, 1]
+    xs = [1 / (1 + k / 7) for k in range(8)]
+    assert limit([[v] for v in xs], [2 + 3 * v for v in xs]).value == pytest.approx(2.0, abs=1e-9)
+
+
+def test_a_single_level_has_no_rates_and_reads_whether_its_figures_stopped_changing():
+    """One level: no rates. The limit is the last value, its uncertainty the spread (a crash before this test)."""
+    flat = [Point(i + 1, (), 0.2, 0.2) for i in range(10)]
+    assert decide(flat, 1e-3)[0] == "infeasible" and limit([()] * 4, [0.2] * 4).value == pytest.approx(0.2)
+    assert decide([Point(i + 1, (), 0.0, 0.0) for i in range(10)], 1e-3)[0] == "feasible"

@@ -111,3 +111,17 @@ def test_an_undeclared_shape_settles_the_factors_at_the_first_lagrangian():
     assert alm.penalty("eq") == 5.0  # the cap's rows are not known yet
     alm.lagrangian(torch.tensor(0.0), {"cap": torch.zeros(201), "eq": torch.zeros(1)})
     assert alm.penalty("eq") == pytest.approx(5.0 / 201)
+
+
+def test_a_block_of_no_rows_weighs_nothing_in_the_defaults():
+    """Level 0: 10 rows, level 1: 1000 rows (its rows weigh less under 'mean': factor 1, penalty 5). A block of
+    shape (0,) on level 1 has no row to weigh; before, it weighed gamma (as one row) and cut level 1's default
+    penalty to 0.5 (the factor (1/10) / 1)."""
+
+    def alm(*extra):
+        return alm_of(ConstraintBlock("high", cones.Nonpositive(), priority=0, shape=(10,)),
+                      ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(1000,)), *extra)  # fmt: skip
+
+    assert alm().penalty("low") == pytest.approx(5.0)
+    with_empty = alm(ConstraintBlock("none", cones.Nonpositive(), priority=1, shape=(0,)))
+    assert with_empty.penalty("low") == pytest.approx(5.0) and with_empty.penalty("none") == pytest.approx(5.0)
