@@ -18,6 +18,7 @@ PedSampling = Literal["in_batch", "stratified"]
 Schedule = Literal["paper", "polynomial", "polynomial2", "geometric", "default", "staged"]
 FlatNormalization = Literal["per_row", "per_block"]
 Precision = Literal["fp32", "bf16"]
+AccRows = Literal["all", "not_visible"]
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,9 @@ class TrainConfig:
     schedule: Schedule = "paper"  # hierarchical penalties (B | A): see train.HIERARCHICAL_SCHEDULES
     flat_normalization: FlatNormalization = "per_row"  # "per_row": A and B rows weigh the same ("treated equally")
     precision: Precision = "fp32"  # "bf16": the network under bfloat16 autocast (AMX on this CPU); the rest float32
+    # block A's rows: "all" (every dataset row, the paper's problem) or "not_visible" (only the rows without a
+    # visible pedestrian: a diagnostic, A neither pulls nor weighs on the rows B constrains; examples/toy_car/lanes.py)
+    acc_rows: AccRows = "all"
 
     def __post_init__(self) -> None:
         for name, kind in get_type_hints(TrainConfig).items():

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 
 from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
 
-from .config import Config
+from .config import AccRows, Config
 from .constraints import braking_residual, total_acc_residual
 from .dataset import replay_buffer
 from .env import OBS_DIM
@@ -111,10 +111,27 @@ class Data:
     def build(cls, td: TensorDict) -> Data:
         return cls(td, td.get("ped_visible").squeeze(-1).nonzero().squeeze(-1))
 
+    def acc_rows(self, which: AccRows) -> torch.Tensor | None:
+        """The dataset rows of block A's rows, in A-row order (``TrainConfig.acc_rows``).
+
+        Returns:
+            None for ``"all"`` (A's row ``i`` is dataset row ``i``); for ``"not_visible"`` the rows without a visible
+            pedestrian.
+        """
+        return None if which == "all" else (~self.td.get("ped_visible").squeeze(-1)).nonzero().squeeze(-1)
+
+
+def row_numbers(rows: torch.Tensor, n: int) -> torch.Tensor:
+    """A block's row number of each of ``n`` dataset rows, -1 where it has none; ``rows``: the block's dataset rows."""
+    number = torch.full((n,), -1, dtype=torch.long, device=rows.device)
+    number[rows] = torch.arange(rows.numel(), device=rows.device)
+    return number
+
 
 def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
     """The constraint blocks of ``method`` (for ``schedule="staged"``, without penalties: StagedALM sets its own)."""
-    n_a, n_b = data.n, data.ped_rows.numel()
+    a_rows, n_b = data.acc_rows(cfg.train.acc_rows), data.ped_rows.numel()
+    n_a = data.n if a_rows is None else a_rows.numel()
     harmonic = schedules.Harmonic(5.0)
     if method == "hierarchical":
         schedule = cfg.train.schedule
@@ -163,11 +180,17 @@ def outer_update(
     """All multipliers at the current policy, over the dataset (this rank's shard of it), chunk by chunk."""
     names = {b.name for b in alm.blocks}
     shard = shard or Shard.whole(data)
+    a_rows = data.acc_rows(cfg.train.acc_rows)
+    a_number = None if a_rows is None else row_numbers(a_rows, data.n)
     with torch.no_grad(), alm.outer_update() as upd:
         for start in range(0, shard.rows.numel(), chunk):
             rows = shard.rows[start : start + chunk]
+            index = rows  # the chunk's A-row numbers
+            if a_number is not None:
+                rows = rows[a_number[rows] >= 0]
+                index = a_number[rows]
             part = data.td[rows]
-            upd.add({"total_acc": (a_residual(policy(part.get("observation")), part, cfg), rows)})
+            upd.add({"total_acc": (a_residual(policy(part.get("observation")), part, cfg), index)})
         if "pedestrian" in names:
             for start in range(0, shard.ped.numel(), chunk):
                 idx = shard.ped[start : start + chunk]
@@ -205,6 +228,10 @@ def atomic_save(obj: object, path: Path) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+# TrainConfig fields added after checkpoints first recorded their run, with the value older checkpoints trained with
+ADDED_FIELDS = {"acc_rows": "all"}
 
 
 class ResumeError(ValueError):
@@ -251,6 +278,8 @@ def read_checkpoint(ckpt: Path, record: dict, device: torch.device | str) -> dic
         raise ResumeError(f"checkpoint {ckpt} has {done} outer iterations, this run asks for train.outer = "
                           f"{record['train']['outer']}; {advice}")  # fmt: skip
     saved["train"]["outer"] = record["train"]["outer"]  # may grow: the run continues
+    for name, value in ADDED_FIELDS.items():  # a checkpoint older than the field trained with this value
+        saved["train"].setdefault(name, value)
     diff = _differences(saved, record)
     if diff:
         raise ResumeError(f"checkpoint {ckpt} was made by another run: " + "; ".join(diff) + f"; {advice}")
@@ -317,8 +346,9 @@ class Batches:
         self.uniform = replay_buffer(train_td, tc.batch // shard.world, device)  # each rank samples its own shard
         if self.stratified:
             self.ped = replay_buffer(data.td[data.ped_rows].select(*train_td.keys()).clone(), tc.ped_batch, device)
-        self.b_row_of = torch.full((data.n,), -1, dtype=torch.long, device=device)
-        self.b_row_of[data.ped_rows] = torch.arange(data.ped_rows.numel(), device=device)
+        self.b_row_of = row_numbers(data.ped_rows, data.n)
+        a_rows = data.acc_rows(tc.acc_rows)
+        self.a_row_of = None if a_rows is None else row_numbers(a_rows, data.n)  # None: A's row i is dataset row i
 
     def step_loss(self, run: Run) -> tuple[torch.Tensor, torch.Tensor]:
         """One step's behaviour-cloning loss and Lagrangian."""
@@ -328,7 +358,11 @@ class Batches:
         pred_std = run.model(batch.get("observation"), standardized=True)
         pred = policy.unscale(pred_std)
         bc = policy.bc_loss(pred_std, batch.get("action"))
-        given = {"total_acc": (a_residual(pred, batch, cfg), index)}
+        a_pred, a_batch, a_index = pred, batch, index  # A's rows: the whole batch, or its rows among A's
+        if self.a_row_of is not None:
+            keep = self.a_row_of[index] >= 0
+            a_pred, a_batch, a_index = pred[keep], batch[keep], self.a_row_of[index[keep]]
+        given = {"total_acc": (a_residual(a_pred, a_batch, cfg), a_index)}
         if self.with_b and not self.stratified:
             b_index = self.b_row_of[index]
             vis = b_index >= 0
