@@ -58,6 +58,7 @@ SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
 MIN_POINTS = 3  # for a fit
 VERDICT_POINTS = 5  # for a verdict: a window of fewer points can follow the law's early transient
 DISTINCT = 1e-3  # a fit's column must differ from the span of the columns before it by this part of its norm
+REACH = 2.0  # a verdict's limit lies at most this many times the window's spread beyond its last value
 
 
 @dataclass(frozen=True)
@@ -194,13 +195,30 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
     shift_new, violation_new = _limits(newer, first_rate=True)
     recent_shift = statistics.median(p.shift for p in use)  # robust to the spikes of stochastic inner solves
     recent_violation = statistics.median(p.violation for p in use)
-    if shift.lower > tol and shift_new.value > tol and recent_shift > tol:
+    shifts, violations = [p.shift for p in use], [p.violation for p in use]
+    if shift.lower > tol and shift_new.value > tol and recent_shift > tol and _reached(shift, shifts):
         return "infeasible", shift, violation
-    settling = max(shift.upper, violation.upper, shift_new.upper, violation_new.upper) <= tol  # falls below tol
+    settling = (  # falls below tol
+        max(shift.upper, violation.upper, shift_new.upper, violation_new.upper) <= tol
+        and _reached(shift, shifts)
+        and _reached(violation, violations)
+    )
     there = recent_shift <= tol and recent_violation <= tol and shift.lower <= tol  # below tol already
     if settling or there:
         return "feasible", shift, violation
     return "not settled", shift, violation
+
+
+def _reached(fit: Limit, y: Sequence[float]) -> bool:
+    r"""Whether the fitted limit lies within :data:`REACH` times the window's spread of its last value.
+
+    Along the law :math:`y \approx y_\infty + b\,x` with rates falling at least like :math:`1/i` over a window of
+    the run's last half, the way left to the limit, :math:`b\,x_{last}`, is at most about the way the window came,
+    :math:`b\,(x_{first} - x_{last})`. A limit much further than that is the fit extrapolating a jump of the last
+    points (a stochastic inner loop's), not a trend the window shows.
+    """
+    spread = max(y) - min(y)
+    return abs(fit.value - y[-1]) <= REACH * spread + 1e-12 * max(abs(v) for v in y)
 
 
 def _limits(points: Sequence[Point], first_rate: bool = False) -> tuple[Limit, Limit]:

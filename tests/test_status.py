@@ -134,3 +134,17 @@ def test_a_single_level_has_no_rates_and_reads_whether_its_figures_stopped_chang
     flat = [Point(i + 1, (), 0.2, 0.2) for i in range(10)]
     assert decide(flat, 1e-3)[0] == "infeasible" and limit([()] * 4, [0.2] * 4).value == pytest.approx(0.2)
     assert decide([Point(i + 1, (), 0.0, 0.0) for i in range(10)], 1e-3)[0] == "feasible"
+
+
+def test_a_jump_of_the_last_points_is_not_read_as_a_limit():
+    """The toy car's pedestrian level at the quick budget (seed 3's largest shifts, outer iterations 1-15, the
+    paper's schedule: rate 1/(3(i+1))): B's violation rose over the last three updates (0.8 -> 1.4), and the fit
+    extrapolated that to a limit of 5.6, four times further than the window ever moved; the level was read
+    infeasible. A limit beyond reach of the window's own spread is not a verdict."""
+    shifts = [2.04, 1.26, 0.93, 1.14, 0.81, 0.91, 0.86, 0.95, 0.84, 0.88, 0.8, 0.91, 1.29, 1.4, 1.36]
+    points = [Point(i + 1, (1 / (3 * (i + 2)),), s, s) for i, s in enumerate(shifts)]
+    status, shift, _ = decide(points, 1e-3)
+    assert abs(shift.value - shifts[-1]) > 2 * (max(shifts[7:]) - min(shifts[7:]))  # the fit does extrapolate
+    assert status == "not settled"
+    steady = [Point(i + 1, (1 / (3 * (i + 2)),), 1.0 + 0.5 / (i + 2), 1.0 + 0.5 / (i + 2)) for i in range(15)]
+    assert decide(steady, 1e-3)[0] == "infeasible"  # a trend toward 1 that the window shows still is one
