@@ -4,6 +4,11 @@ Run: python tests/convergence_table.py [--outer 1000]
 Prints, per case and schedule, ||x_i - x*|| after 10, 100 and `outer` outer
 iterations and the first i at which it falls below 1e-2, 1e-4, 1e-6 (float64,
 LBFGS inner solves, reduction="sum"). The figures in README.md come from here.
+
+Once a penalty reaches 1e6, the inner solves also stop when LBFGS changes the loss by less than 1e-14 of its value
+(``ROUNDING``): there float64 rounding stalls the line search short of the gradient tolerance, and an outer
+iteration would take thousands of evaluations (the default schedules get there after a few hundred outer
+iterations).
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from problems import CASES, run_alm, soc_ball_case
 
 from lexalm import schedules as S
+
+ROUNDING = 1e-14
 
 
 def families(n: int) -> dict[str, list]:
@@ -51,7 +58,7 @@ def main() -> None:
         answer = torch.tensor(case.answer, dtype=torch.float64)
         for label, sched in families(case.num_levels).items():
             t = time.perf_counter()
-            _, xs = run_alm(case, sched, args.outer)
+            _, xs = run_alm(case, sched, args.outer, rounding=ROUNDING)
             errs = [float((x - answer).norm()) for x in xs]
             cells = [f"{errs[i]:.2e}" for i in (9, 99, args.outer - 1)]
             hits = [first_below(errs, tol) for tol in (1e-2, 1e-4, 1e-6)]

@@ -7,6 +7,7 @@ in the sum form of the augmented Lagrangian (``reduction="sum"``).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -196,11 +197,13 @@ def run_alm(
     flat: bool = False,
     reduction: str = "sum",
     dtype: torch.dtype = torch.float64,
+    rounding: float = 0.0,
 ) -> tuple[HierarchicalALM, list[Tensor]]:
-    """Algorithm 1 with (near) exact inner solves by LBFGS; returns the ALM and x after each outer iteration."""
+    """Algorithm 1 with (near) exact inner solves by LBFGS (``rounding``: see :func:`inner_solve`); returns the ALM
+    and x after each outer iteration."""
     x = torch.tensor(case.c, dtype=dtype).requires_grad_(True)
     alm = make_alm(case, x, schedules, flat=flat, reduction=reduction)
-    return alm, iterate(alm, case, x, outer, inner_solve)
+    return alm, iterate(alm, case, x, outer, functools.partial(inner_solve, rounding=rounding))
 
 
 def iterate(alm: HierarchicalALM, case: Case, x: Tensor, outer: int, solve: Callable) -> list[Tensor]:
@@ -213,7 +216,16 @@ def iterate(alm: HierarchicalALM, case: Case, x: Tensor, outer: int, solve: Call
     return xs
 
 
-def inner_solve(alm: HierarchicalALM, case: Case, x: Tensor, rounds: int = 3) -> None:
+def inner_solve(alm: HierarchicalALM, case: Case, x: Tensor, rounds: int = 3, rounding: float = 0.0) -> None:
+    """LBFGS to the gradient tolerance; with ``rounding > 0``, once a penalty reaches 1e6, also stopped when the loss
+    changes by less than that part of its value (there float64 rounding stalls the line search short of the
+    gradient tolerance, and an outer iteration would take thousands of evaluations)."""
+    if rounding > 0 and max(alm.penalty(b.name) for b in alm.blocks) >= 1e6:
+        with torch.no_grad():
+            scale = abs(float(alm.lagrangian(objective(case, x), residuals(case, x))))
+        for group in alm.optimizer.param_groups:
+            group["tolerance_change"] = max(1e-16, rounding * scale)
+
     def closure() -> Tensor:
         alm.zero_grad()
         loss = alm.lagrangian(objective(case, x), residuals(case, x))
