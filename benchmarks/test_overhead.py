@@ -113,6 +113,14 @@ def mlp():
     return torch.nn.Sequential(*layers, torch.nn.Linear(width, 2))
 
 
+def mlp_alm(opt: torch.optim.Optimizer) -> HierarchicalALM:
+    """The toy car's two blocks over the MLP benchmark's rows: B (braking) at priority 0, A (acceleration) at 1."""
+    return HierarchicalALM(opt, [
+        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
+        ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
+    ])  # fmt: skip
+
+
 def mlp_setup():
     net = mlp()
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
@@ -126,10 +134,7 @@ def mlp_setup():
 
 def mlp_lexalm():
     net, opt, obs, target, v, index, vis = mlp_setup()
-    alm = HierarchicalALM(opt, [
-        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
-        ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
-    ])  # fmt: skip
+    alm = mlp_alm(opt)
 
     def step():
         pred = net(obs)
@@ -148,10 +153,7 @@ def mlp_lexalm_compiled():
     step stays eager. B's rows are taken by index, not by a boolean mask, which would make the shape
     data-dependent (a graph break)."""
     net, opt, obs, target, v, index, vis = mlp_setup()
-    alm = HierarchicalALM(opt, [
-        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
-        ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
-    ])  # fmt: skip
+    alm = mlp_alm(opt)
     rows = vis.nonzero().squeeze(-1)
 
     @torch.compile

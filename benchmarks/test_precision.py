@@ -13,8 +13,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from benchmarks.test_overhead import BATCH, N, mlp_setup
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from benchmarks.test_overhead import BATCH, mlp_alm, mlp_setup
 
 LAYERS = [(7, 512), (512, 512), (512, 512), (512, 512), (512, 2)]
 STEP_FLOP = 3 * 2 * BATCH * sum(i * o for i, o in LAYERS)
@@ -23,10 +22,7 @@ MATMUL = 4096
 
 def precision_step(bf16: bool, compiled: bool):
     net, opt, obs, target, v, index, vis = mlp_setup()
-    alm = HierarchicalALM(opt, [
-        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
-        ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
-    ])  # fmt: skip
+    alm = mlp_alm(opt)
     rows = vis.nonzero().squeeze(-1)
 
     def lagrangian():
