@@ -2,9 +2,10 @@
 
 The 3-level problem ``mono-cap-eq`` of tests/practical.py (a monotone level of 100 rows over a cap of 201 rows
 over a one-row equality that conflicts with the cap; exact shift of the equality 0.3), 30 outer x 200 Adam steps
-(lr 3e-3), three seeds. StagedALM's stages cannot settle by evidence under Adam (the gradient does not vanish),
-so they end on ``max_stage_iterations`` (5 each, then 15 on the shifted problem). Printed per run: the objective
-(MSE) at the end, the levels' largest violations, the equality's frozen shift, the statuses.
+(lr 3e-3), three seeds. Under Adam the gradient does not vanish, so StagedALM's stages end on its calm window
+(the defaults) or on ``max_stage_iterations``. Printed per run: the objective (MSE) at the end against the exact
+lexicographic one in function space (cvxpy), the levels' largest violations, the equality's shift (StagedALM: the
+frozen one, and the outer iteration its stage ended), the statuses.
 """
 
 from __future__ import annotations
@@ -18,6 +19,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from practical import PROBLEMS
 
 from lexalm import ConstraintBlock, HierarchicalALM, StagedALM
+
+
+def exact_mse() -> float:
+    """The lexicographic answer's MSE over free values at the grid points: the cap and monotonicity hold, f(1) is
+    as close to 0.8 as they allow (0.5), then the fit."""
+    import cvxpy as cp
+    import numpy as np
+
+    x = np.linspace(-2, 2, 201)
+    right, at1 = np.where(x >= 0)[0], int(np.abs(x - 1).argmin())
+    f = cp.Variable(201)
+    constraints = [f[right][1:] >= f[right][:-1], f <= 0.5, f[at1] == 0.5]
+    return float(cp.Problem(cp.Minimize(cp.sum_squares(f - np.sin(2 * x)) / 201), constraints).solve())
 
 
 def run(seed: int, make, outer: int = 30, inner: int = 200):
@@ -39,24 +53,31 @@ def run(seed: int, make, outer: int = 30, inner: int = 200):
     with torch.no_grad():
         f = model(p.x).squeeze(1)
         r = p.residuals(f)
-        viol = [float((-r["mono"]).clamp(min=0).max()), float(r["cap"].clamp(min=0).max()), float(r["eq"].abs())]
-    return float((f - y).square().mean()), viol, [lv.status for lv in alm.report().levels]
+        viol = [float((-r["mono"]).clamp(min=0).max()), float(r["cap"].clamp(min=0).max())]
+    if isinstance(alm, StagedALM):
+        shift = f"{float(alm.shift('eq').abs()):.4f} (i = {alm.stage_ends[2]})" if alm.stage > 2 else "none"
+    else:
+        shift = f"{float(r['eq'].abs()):.4f}"
+    return float((f - y).square().mean()), viol, shift, [lv.status for lv in alm.report().levels]
 
 
 def main() -> None:
     torch.set_num_threads(1)
-    staged = dict(max_stage_iterations=5, objective_weight=1.0)
     makes = {
         "HierarchicalALM (defaults)": lambda o, b: HierarchicalALM(o, b),
-        "StagedALM, stages of 5, objective kept": lambda o, b: StagedALM(o, b, **staged),
-        "StagedALM, stages of 5, penalty 100": lambda o, b: StagedALM(o, b, **staged, penalty=100.0),
+        "StagedALM (defaults)": lambda o, b: StagedALM(o, b),
+        "StagedALM, penalty 300": lambda o, b: StagedALM(o, b, penalty=300.0),
+        "StagedALM, stages of 5, objective kept": lambda o, b: StagedALM(
+            o, b, max_stage_iterations=5, objective_weight=1.0
+        ),
     }
+    print(f"exact lexicographic MSE (function space): {exact_mse():.4f}\n")
     print("| method | seed | MSE | monotone violation | cap violation | equality shift (exact 0.3) | statuses |")
     print("|---|---|---|---|---|---|---|")
     for name, make in makes.items():
         for seed in (0, 1, 2):
-            mse, viol, statuses = run(seed, make)
-            print(f"| {name} | {seed} | {mse:.4f} | {viol[0]:.2e} | {viol[1]:.2e} | {viol[2]:.3f} | "
+            mse, viol, shift, statuses = run(seed, make)
+            print(f"| {name} | {seed} | {mse:.4f} | {viol[0]:.2e} | {viol[1]:.2e} | {shift} | "
                   f"{', '.join(statuses)} |", flush=True)  # fmt: skip
 
 

@@ -19,6 +19,19 @@ is frozen as :math:`\hat s_b` and the next stage begins. The last stage, :math:`
 the ALM on :math:`\min f` subject to every level shifted by its frozen shift: a feasible
 problem whose solution is the lexicographic answer when the shifts are exact.
 
+A stochastic inner loop (a few steps of SGD or Adam) never makes the estimate stop
+changing to ``tol`` nor the gradient vanish. For it a stage also ends on a *calm window*:
+over the last ``window`` outer updates that gave every row of the level, every
+entry of the estimate stays within :math:`\tau = \max(\text{tol},\ \text{rtol}\cdot\max|\bar s|)`
+of itself; an entry that moves one way through the window is extrapolated geometrically,
+:math:`|\Delta_{last}|\,\rho/(1-\rho)` with :math:`\rho = (|\Delta_{last}|/|\Delta_{first}|)^{1/(W-2)}`,
+and must be within :math:`\tau` of its limit; the shifted constraints above miss by at
+most :math:`\tau`; and the estimate moved at all (a bit-identical window is a stalled
+solver, unless it is exactly 0, the least shift there is). The frozen shift is then the
+window's mean (an entry with a trend: its newest value) and the report's uncertainty the
+window's spread plus the remainder. This is a heuristic (a drift slower than the noise
+over the window passes it), not a guarantee; the exact rule above is unchanged.
+
 With ``objective_weight`` :math:`\omega = 0` (the default) a stage's shift is exact; a
 positive :math:`\omega` keeps the objective in play during the stages (useful when the
 inner solves are a few steps of Adam on a network that should not forget its task) at the
@@ -50,7 +63,7 @@ from .status import Limit, Status, decide
 from .stopping import grad_sq_norm
 from .update import ChunkResult
 
-__all__ = ["STALL_WARNING", "Capped", "StagedALM"]
+__all__ = ["STALL_WARNING", "Calm", "Capped", "StagedALM", "calm_window"]
 
 STALL_WARNING = 50  # a stage without max_stage_iterations warns once after this many outer iterations
 
@@ -101,12 +114,16 @@ class StagedALM(HierarchicalALM):
             would read as stationary, so leave them (or set them to ``None``: then,
             without gradients, a stage ends only by ``max_stage_iterations``, and a
             warning says so).
+        window: The calm window's length in outer updates (see the module text), used only when the inner solve
+            was not stationary at the update; at least 3. Updates that give only some of the level's rows (by
+            index) do not count: with only those, a stage ends on ``tol`` or on its cap.
+        rtol: The calm window's relative tolerance :math:`\tau/\max|\bar s|`.
         max_stage_iterations: End a stage after this many outer iterations
             whatever the evidence: an int, or one per level. Inexact inner solves
-            (a few steps of SGD or Adam) never settle to ``tol``: give them a cap
-            (a stage that runs :data:`STALL_WARNING` outer iterations without one
-            warns). A level whose stage ended on its cap reads "not settled" in
-            the report; :attr:`capped` gives the estimate's last change and the
+            (a few steps of SGD or Adam) settle by the calm window, or never (a
+            slow drift, a stalled solver): a stage that runs :data:`STALL_WARNING`
+            outer iterations without a cap warns. A level whose stage ended on
+            its cap reads "not settled" in the report; :attr:`capped` gives the estimate's last change and the
             gradient's ratio to its largest, which say how far from settled it was.
         **kwargs: As for :class:`~lexalm.HierarchicalALM` (``device``,
             ``multipliers``, ``feasibility_tol``, ``check_values``).
@@ -147,6 +164,8 @@ class StagedALM(HierarchicalALM):
         objective_weight: float = 0.0,
         tol: float = 1e-9,
         grad_tol: float = 1e-6,
+        window: int = 5,
+        rtol: float = 1e-2,
         max_stage_iterations: int | Sequence[int] | None = None,
         **kwargs: Any,
     ) -> None:
@@ -164,6 +183,10 @@ class StagedALM(HierarchicalALM):
             raise ValueError(f"objective_weight must be finite and >= 0, got {objective_weight!r}")
         self.tol = positive_finite(tol, "tol")
         self.grad_tol = positive_finite(grad_tol, "grad_tol")
+        if isinstance(window, bool) or not isinstance(window, int) or window < 3:
+            raise ValueError(f"window must be an int >= 3, got {window!r}")
+        self.window = window
+        self.rtol = positive_finite(rtol, "rtol")
         super().__init__(
             optimizer,
             [replace(b, penalty=constant) if isinstance(b, ConstraintBlock) else b for b in blocks],
@@ -189,6 +212,7 @@ class StagedALM(HierarchicalALM):
         self._stage_ends: list[int] = []
         self._progress = _Progress()  # the evidence gathered in the current stage
         self._capped: dict[int, Capped] = {}  # the levels whose stage ended on its cap
+        self._calm: dict[int, float] = {}  # the levels whose stage ended on a calm window, and its spread
         self._shifts = {b.name: MultiplierTable(b, self._device, "shifts") for b in self.blocks}  # frozen shifts ŝ
         self._estimates = {b.name: MultiplierTable(b, self._device, "estimates") for b in self.blocks}  # the stage's
 
@@ -207,6 +231,12 @@ class StagedALM(HierarchicalALM):
     def capped(self) -> dict[int, Capped]:
         """The levels whose stage ended on ``max_stage_iterations``, and how far from settled each was."""
         return dict(self._capped)
+
+    @property
+    def calm(self) -> dict[int, float]:
+        """The levels whose stage ended on a calm window, and the uncertainty of the frozen shift (the window's
+        spread plus any trend's remainder; max abs over the entries)."""
+        return dict(self._calm)
 
     def step(self, closure: Callable[[], Any] | None = None) -> Any:
         """One step of the base optimizer; the parameters' gradient norm then is the stage's stationarity figure
@@ -286,6 +316,11 @@ class StagedALM(HierarchicalALM):
         empty = all(shape[0] == 0 for shape in shapes.values())  # nothing to find: the stage is over
         stationary = self._progress.stationary(self._gradient(), self.grad_tol)
         evidence = empty or (given and self._progress.confirmed_all() and missing <= self.tol and stationary)
+        calm = None
+        if not empty and given and self._progress.full:  # a window holds updates that gave every row
+            self._progress.snap({n: self._estimates[n].values for n in level}, self.window)
+            if not evidence and not stationary:
+                calm = calm_window(self._progress.window, self.window, self.tol, self.rtol, missing)
         cap = self._caps[self._stage]
         ran = self.outer_iteration - self._stage_start()
         if not evidence and cap is None and ran >= STALL_WARNING:
@@ -296,14 +331,19 @@ class StagedALM(HierarchicalALM):
                 "inexact inner solves never settle to tol: set max_stage_iterations, or solve the inner problems "
                 "to stationarity",
             )
-        if evidence or (cap is not None and ran >= cap):
-            if not evidence:
+        if evidence or calm is not None or (cap is not None and ran >= cap):
+            if calm is not None:
+                self._calm[self._stage] = calm.spread
+            elif not evidence:
                 self._capped[self._stage] = Capped(max(self._progress.last_change, missing), self._progress.ratio())
             for name in level:
                 estimate = self._estimates[name]
                 self._shifts[name].allocate(self._tables[name].shape)  # type: ignore[arg-type]
                 if estimate.values is not None:
-                    self._shifts[name].write(None, estimate.external().clone())
+                    value = estimate.external()
+                    if calm is not None:
+                        value = calm.shifts[name].reshape(value.shape)
+                    self._shifts[name].write(None, value.clone())
                 estimate.clear()
             self._stage += 1
             self._stage_ends.append(self.outer_iteration)
@@ -346,7 +386,7 @@ class StagedALM(HierarchicalALM):
             if k in self._capped:  # frozen on the cap: how far it is from settled is not known
                 out.append(("not settled", Limit(frozen, math.inf), Limit(frozen, math.inf)))
                 continue
-            shift = Limit(frozen, abs(now.value - frozen))
+            shift = Limit(frozen, max(abs(now.value - frozen), self._calm.get(k, 0.0)))
             status: Status = "infeasible" if shift.lower > self.feasibility_tol else (
                 "feasible" if shift.upper <= self.feasibility_tol else "not settled")  # fmt: skip
             out.append((status, shift, shift))
@@ -366,6 +406,8 @@ class StagedALM(HierarchicalALM):
                          "seen": {n: m.clone() for n, m in self._progress.seen.items()},
                          "confirmed": {n: m.clone() for n, m in self._progress.confirmed.items()}},
             "capped": {str(k): list(v) for k, v in self._capped.items()},
+            "calm": {str(k): v for k, v in self._calm.items()},
+            "window": [{n: t.clone() for n, t in snap.items()} for snap in self._progress.window],
         }  # fmt: skip
         return state
 
@@ -396,28 +438,33 @@ class StagedALM(HierarchicalALM):
             if set(saved) != set(tables):
                 raise ValueError(f"state dict {key} are for blocks {sorted(saved)}, this StagedALM's: {sorted(tables)}")
             checked[key] = {n: tables[n].check(v) for n, v in saved.items()}
-        progress, capped = self._checked_evidence(state_dict, stage)
+        progress, capped, calm = self._checked_evidence(state_dict, stage)
         super()._load(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
                 tables[n].load(value)
         self._stage, self._stage_ends = stage, list(ends)
-        self._progress, self._capped = progress, capped
+        self._progress, self._capped, self._calm = progress, capped, calm
 
-    def _checked_evidence(self, state_dict: Mapping[str, Any], stage: int) -> tuple[_Progress, dict[int, Capped]]:
-        """The stage's evidence and the capped stages from a state dict (absent before lexalm 0.2: none; no
-        confirmed rows before 0.2.1: every row is confirmed again)."""
+    def _checked_evidence(
+        self, state_dict: Mapping[str, Any], stage: int
+    ) -> tuple[_Progress, dict[int, Capped], dict[int, float]]:
+        """The stage's evidence, the capped and the calm-ended stages from a state dict (absent before lexalm 0.2:
+        none; no confirmed rows before 0.2.1: every row is confirmed again; no window before 0.3: it starts again)."""
         stages = state_dict["stages"]
         ev, capped = stages.get("evidence", {}), stages.get("capped", {})
         try:
+            calm = {int(k): float(v) for k, v in dict(stages.get("calm", {})).items()}
+            window = [dict(snap) for snap in stages.get("window", [])]
             masks = {key: {str(n): m for n, m in dict(ev.get(key, {})).items()} for key in ("seen", "confirmed")}
             grad, grad_max = ev.get("grad"), float(ev.get("grad_max", 0.0))
             last_change, warned = float(ev.get("last_change", math.inf)), {str(w) for w in ev.get("warned", [])}
             caps = {int(k): Capped(float(v[0]), float(v[1])) for k, v in dict(capped).items()}
         except (TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"state dict stage evidence is malformed ({err})") from None
-        if any(not 0 <= k < stage for k in caps):
-            raise ValueError(f"state dict marks levels {sorted(caps)} capped; stages before {stage} have ended")
+        for what, levels in (("capped", caps), ("calm", calm)):
+            if any(not 0 <= k < stage for k in levels):
+                raise ValueError(f"state dict marks levels {sorted(levels)} {what}; stages before {stage} have ended")
         level = set(self._levels[stage]) if stage < len(self._levels) else set()
         multipliers = state_dict.get("multipliers")
         for key, saved in masks.items():
@@ -430,8 +477,17 @@ class StagedALM(HierarchicalALM):
                         f"block of stage {stage}'s level, got {mask!r:.80}"
                     )
         seen, confirmed = ({n: m.cpu().clone() for n, m in masks[key].items()} for key in ("seen", "confirmed"))
-        progress = _Progress(seen, confirmed, None if grad is None else float(grad), grad_max, last_change, warned)
-        return progress, caps
+        for snap in window:
+            lams = {n: multipliers.get(n) if isinstance(multipliers, Mapping) else None for n in level}
+            if set(snap) != level or any(not isinstance(t, Tensor) or not isinstance(lams[n], Tensor)
+                                         or t.numel() != lams[n].numel() for n, t in snap.items()):  # fmt: skip
+                raise ValueError(f"state dict stage window entries must give one estimate table per block of stage "
+                                 f"{stage}'s level ({sorted(level)}), shaped as its multipliers")  # fmt: skip
+        progress = _Progress(seen, confirmed, None if grad is None else float(grad), grad_max, last_change, warned,
+                             window=[{n: t.to(self._device, self._blocks[n].dtype).reshape(
+                                 table_shape(self._blocks[n], tuple(lams[n].shape))).clone()
+                                 for n, t in snap.items()} for snap in window])  # fmt: skip
+        return progress, caps, calm
 
 
 @dataclass
@@ -446,6 +502,8 @@ class _Progress:
     last_change: float = math.inf
     warned: set[str] = field(default_factory=set)
     step_grad: Tensor | None = None  # the squared gradient norm at the last step since the update (not saved)
+    full: bool = False  # whether the last update gave every row of the level (not saved: set by every update)
+    window: list[dict[str, Tensor]] = field(default_factory=list)  # the level's estimates at its last updates
 
     def given_before(self, name: str, index: Tensor | None, rows: int, device: torch.device) -> Tensor:
         """Which of the rows (``index``; ``None``: all ``rows``) an earlier update of the stage gave."""
@@ -457,23 +515,32 @@ class _Progress:
     def see(self, given: Mapping[str, list[tuple[Tensor | None, Tensor]]], shapes: Mapping[str, tuple[int, ...]],
             tol: float) -> bool:  # fmt: skip
         """Mark the rows given (per chunk: its index and each row's change) and confirm those that changed by at most
-        ``tol``; True when the update gave rows."""
-        changes = []
+        ``tol``; True when the update gave rows. ``self.full`` says whether it gave every row of the level."""
+        changes, self.full = [], True
         for name, chunks in given.items():
             seen = self.seen.setdefault(name, torch.zeros(shapes[name][0], dtype=torch.bool))
             confirmed = self.confirmed.setdefault(name, torch.zeros(shapes[name][0], dtype=torch.bool))
+            now = torch.zeros(shapes[name][0], dtype=torch.bool)
             for index, change in chunks:
                 at, change = (slice(None) if index is None else index.cpu()), change.cpu()
-                seen[at] = True
+                seen[at] = now[at] = True
                 confirmed[at] = change <= tol
                 if change.numel():
                     changes.append(change.amax())
+            self.full = self.full and bool(now.all())
         if changes:
             self.last_change = float(torch.stack(changes).amax())
         return bool(changes)
 
     def confirmed_all(self) -> bool:
         return all(bool(m.all()) for m in self.confirmed.values())
+
+    def snap(self, estimates: Mapping[str, Tensor | None], window: int) -> None:
+        """Keep a copy of the level's estimates; the last ``window`` are kept."""
+        if any(v is None for v in estimates.values()):
+            return
+        self.window.append({n: v.clone() for n, v in estimates.items()})  # type: ignore[union-attr]
+        del self.window[:-window]
 
     def stationary(self, grad: float | None, grad_tol: float) -> bool:
         """Take one update's gradient norm; whether the inner solve ended stationary."""
@@ -489,6 +556,55 @@ class _Progress:
         if kind not in self.warned:
             warnings.warn(message, category, stacklevel=caller_level())
             self.warned.add(kind)
+
+
+class Calm(NamedTuple):
+    """A calm window's verdict: the shifts to freeze (the window's mean, or its last estimate where the estimate
+    is converging monotonically) and the uncertainty the report gives them."""
+
+    shifts: dict[str, Tensor]
+    spread: float
+
+
+def calm_window(
+    snaps: Sequence[Mapping[str, Tensor]], window: int, tol: float, rtol: float, missing: float
+) -> Calm | None:
+    r"""Whether a window of a level's estimates has settled under a stochastic inner loop (see the module text).
+
+    Args:
+        snaps: The level's estimate tables at its last outer updates, oldest first.
+        window: How many are needed.
+        tol: The absolute floor of :math:`\tau`.
+        rtol: :math:`\tau`'s part of the window's largest mean estimate.
+        missing: What the shifted constraints above still miss.
+
+    Returns:
+        The shifts to freeze and their uncertainty, or ``None`` if the window is not calm.
+    """
+    if len(snaps) < window:
+        return None
+    stacks = {n: torch.stack([s[n] for s in snaps]).flatten(1).double() for n in snaps[0]}
+    scale = max((float(t.mean(0).abs().max()) for t in stacks.values() if t.numel()), default=0.0)
+    if scale == 0.0:  # exactly zero throughout: no shift is smaller
+        return Calm({n: snaps[-1][n].clone() for n in stacks}, 0.0)
+    tau, spread, left = max(tol, rtol * scale), 0.0, 0.0
+    shifts = {}
+    for n, t in stacks.items():
+        if not t.numel():
+            shifts[n] = snaps[-1][n].clone()
+            continue
+        spread = max(spread, float((t.amax(0) - t.amin(0)).max()))
+        steps = t.diff(dim=0)
+        trend = (steps > 0).all(0) | (steps < 0).all(0)  # an entry that moves one way: extrapolate it
+        first, last = steps[0].abs(), steps[-1].abs()
+        rho = (last / first) ** (1 / (len(steps) - 1))
+        remaining = torch.where(rho < 1, last * rho / (1 - rho), torch.full_like(rho, math.inf))
+        left = max(left, float(torch.where(trend, remaining, torch.zeros_like(rho)).max()))
+        value = torch.where(trend, t[-1], t.mean(0))  # the newest where it moves one way, else the mean
+        shifts[n] = value.to(snaps[-1][n].dtype).reshape(snaps[-1][n].shape)
+    if spread == 0.0 or spread > tau or left > tau or missing > tau:  # bit-identical: a solver that stopped moving
+        return None
+    return Calm(shifts, spread + left)
 
 
 def _row_max_abs(t: Tensor) -> Tensor:

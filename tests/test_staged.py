@@ -165,6 +165,10 @@ def test_bad_arguments_name_what_is_wrong():
         StagedALM(opt, blocks, max_stage_iterations=[1, 2, 3])
     with pytest.raises(ValueError, match="positive ints"):
         StagedALM(opt, blocks, max_stage_iterations=0)
+    with pytest.raises(ValueError, match="window must be an int >= 3"):
+        StagedALM(opt, blocks, window=2)
+    with pytest.raises(ValueError, match="rtol must be positive"):
+        StagedALM(opt, blocks, rtol=0.0)
 
 
 def test_checkpoint_mid_stage_resumes_exactly():
@@ -276,8 +280,9 @@ def _case7_run(optimizer, steps, outer=100, **kw):
         (lambda p: torch.optim.SGD(p, lr=1e-4), 2, {"tol": 1e-3}),
         (lambda p: torch.optim.SGD(p, lr=1e-3), 5, {"max_stage_iterations": [2, 5]}),
         (lambda p: torch.optim.Adam(p, lr=1e-2), 50, {}),
+        (lambda p: torch.optim.Adam(p, lr=1e-2), 10, {}),
     ],
-    ids=["sgd-1e-4-x2-tol-1e-3", "sgd-1e-3-x5-capped", "adam-1e-2-x50"],
+    ids=["sgd-1e-4-x2-tol-1e-3", "sgd-1e-3-x5-capped", "adam-1e-2-x50", "adam-1e-2-x10"],
 )
 def test_inexact_inner_solves_never_present_a_wrong_shift_as_settled(optimizer, steps, kw):
     """Case 7, 100 outer iterations: the low level's shift is within 1e-2 of (2, 0), or the report says it is not
@@ -466,3 +471,107 @@ def test_a_stage_without_a_cap_that_never_settles_says_so_and_a_capped_one_says_
     assert capped.stage == 2 and set(capped.capped) == {1}
     assert capped.capped[1].change == 0.0 and capped.capped[1].gradient_ratio == pytest.approx(1.0)
     assert capped.report().levels[1].status == "not settled"
+
+
+# ---------------------------------------------------------------- the calm window (stochastic inner loops)
+def _window(values):
+    return [{"b": torch.tensor(v, dtype=F64)} for v in values]
+
+
+def test_a_noisy_window_freezes_its_mean_with_its_spread():
+    """Rows hovering around 2 and 0.5 (alternating noise): frozen at the mean, uncertain by the largest spread."""
+    from lexalm.staged import calm_window
+
+    snaps = _window([[2.01, 0.5], [1.99, 0.502], [2.005, 0.499], [1.995, 0.501], [2.0, 0.498]])
+    calm = calm_window(snaps, 5, tol=1e-9, rtol=1e-2, missing=0.0)
+    assert calm is not None
+    assert calm.shifts["b"].tolist() == pytest.approx([2.0, 0.5], abs=1e-12)
+    assert calm.spread == pytest.approx(0.02, abs=1e-12)  # 2.01 - 1.99; tau = 1e-2 * 2.0 = 0.02
+    assert calm_window(snaps[:4], 5, tol=1e-9, rtol=1e-2, missing=0.0) is None  # too few updates
+    assert calm_window(snaps, 5, tol=1e-9, rtol=1e-2, missing=0.03) is None  # the levels above miss by > tau
+    assert calm_window(snaps, 5, tol=1e-9, rtol=5e-3, missing=0.0) is None  # spread 0.02 > tau 0.01
+
+
+def test_a_trend_is_extrapolated_and_a_slow_or_stalled_one_is_not_calm():
+    """s_k = 1 + 0.5^k: the geometric remainder of the last step is 0.5^k (hand-computed); a slow geometric approach
+    whose remainder exceeds tau is not calm, though its window is narrow; a linear drift
+    has no limit; a bit-identical window is a stalled solver, an all-zero one the least shift there is."""
+    from lexalm.staged import calm_window
+
+    calm = calm_window(_window([[1 + 0.5**i] for i in range(8, 13)]), 5, tol=1e-9, rtol=1e-2, missing=0.0)
+    assert calm is not None and calm.shifts["b"].item() == pytest.approx(1 + 0.5**12, abs=1e-15)
+    assert calm.spread == pytest.approx((0.5**8 - 0.5**12) + 0.5**12, rel=1e-9)  # spread + remainder
+    # 1 + 0.02 * 0.9^k, k = 0..4: spread 0.0069 < tau 0.0102, but 0.02 * 0.9^4 = 0.0131 is still to come
+    assert calm_window(_window([[1 + 0.02 * 0.9**i] for i in range(5)]), 5, 1e-9, 1e-2, 0.0) is None
+    assert calm_window(_window([[2 + 1e-4 * i] for i in range(5)]), 5, 1e-9, 1e-2, 0.0) is None  # no limit
+    assert calm_window(_window([[2.0, 1.0]] * 5), 5, 1e-9, 1e-2, 0.0) is None  # stalled
+    zero = calm_window(_window([[0.0, 0.0]] * 5), 5, 1e-9, 1e-2, 0.0)
+    assert zero is not None and zero.spread == 0.0 and zero.shifts["b"].tolist() == [0.0, 0.0]
+
+
+def test_under_adam_with_the_defaults_the_shift_settles_near_the_truth():
+    """mono-cap-eq (tests/practical.py: a 1-row equality under a 201-row cap under a 100-row monotone level, exact
+    shift 0.3 in function space), StagedALM's defaults, 30 outer x 200 Adam steps. Before the calm window the
+    equality's stage never ended under Adam (the gradient does not vanish): no shift was ever frozen."""
+    from practical import PROBLEMS
+
+    p = PROBLEMS["mono-cap-eq"]()
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(1, 64), torch.nn.Tanh(), torch.nn.Linear(64, 1))
+    blocks = [ConstraintBlock(n, c, priority=k, shape=(m,)) for k, lv in enumerate(p.levels) for n, c, m in lv]
+    alm = StagedALM(torch.optim.Adam(model.parameters(), lr=3e-3), blocks)
+    y = torch.sin(2 * p.x).squeeze(1)
+    for _ in range(30):
+        for _ in range(200):
+            f = model(p.x).squeeze(1)
+            alm.zero_grad()
+            alm.lagrangian((f - y).square().mean(), p.residuals(f)).backward()
+            alm.step()
+        with torch.no_grad():
+            alm.update_multipliers(p.residuals(model(p.x).squeeze(1)))
+    assert alm.stage == 3 and not alm.capped and 2 in alm.calm
+    assert float(alm.shift("eq").abs()) == pytest.approx(0.3, rel=0.05)
+    assert alm.report().levels[2].status == "infeasible"
+
+
+def test_a_checkpoint_mid_window_resumes_exactly():
+    """The window's estimates travel with the state dict: a resumed run ends its stage where the whole one does,
+    with the same frozen shift (case 7, Adam with noisy gradients: the low level's stage ends on a calm window)."""
+    from problems import residuals
+
+    case = CASE["7"]
+
+    def run(outer, state=None):
+        x = torch.tensor(case.c, dtype=F64, requires_grad=True)
+        blocks = [ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+                  for k, b in enumerate(case.blocks)]  # fmt: skip
+        alm = StagedALM(torch.optim.Adam([x], lr=1e-2), blocks)
+        if state is not None:
+            alm.load_state_dict(state[0])
+            with torch.no_grad():
+                x.copy_(state[1])
+        for _ in range(outer):
+            gen = torch.Generator().manual_seed(alm.outer_iteration)  # this outer iteration's noise, resumed or not
+            for _ in range(50):
+                alm.zero_grad()
+                noise = 1e-2 * torch.randn(3, dtype=F64, generator=gen)
+                (alm.lagrangian(objective(case, x), residuals(case, x)) + (noise * x).sum()).backward()
+                alm.step()
+            alm.update_multipliers(residuals(case, x.detach()))
+        return alm, x.detach().clone()
+
+    full, _ = run(30)
+    assert 1 in full.calm, full.stage_ends  # ended on a calm window
+    end = full.stage_ends[1]
+    half, x_half = run(end - 2)
+    assert half.stage == 1 and len(half._progress.window) >= 2
+    resumed, _ = run(30 - (end - 2), (half.state_dict(), x_half))
+    assert resumed.stage_ends == full.stage_ends and resumed.calm == full.calm
+    assert torch.equal(resumed.shift("b1"), full.shift("b1"))
+    assert float((full.shift("b1") - torch.tensor([2.0, 0.0], dtype=F64)).abs().max()) <= full.calm[1]
+    state = half.state_dict()
+    state["stages"]["window"][0] = {"b1": torch.zeros(5, dtype=F64)}  # a table of 5 entries for a 2-row block
+    fresh, _ = run(0)
+    with pytest.raises(ValueError, match="window entries must give one estimate table per block"):
+        fresh.load_state_dict(state)
+    assert fresh.outer_iteration == 0 and fresh.stage == 0 and not fresh._progress.window
