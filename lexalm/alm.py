@@ -46,7 +46,7 @@ from .report import BlockReport, Report, RowStats, assemble
 from .residuals import Residual, Rows, check_values, parse, table_shape
 from .schedules import Scaled, Schedule, ScheduleWarning, check_hierarchy, default_schedules, penalty_at
 from .state import OuterState, Penalties
-from .status import Limit, Point, Status, decide, keep
+from .status import VERDICTS, Limit, Point, Status, decide, keep, stands
 from .update import ChunkResult, OuterUpdate, Staged
 from .weights import inversions, level_factors, level_rates, reference_rows, table_rows, term_scale
 
@@ -370,7 +370,9 @@ class HierarchicalALM(Optimizer):
                         type(self).__name__)  # fmt: skip
 
     def _decisions(self) -> list[tuple[Status, Limit, Limit]]:
-        """Each level's status and limits by :func:`lexalm.status.decide` (unknown: no rows at the last update)."""
+        """Each level's status and limits by :func:`lexalm.status.decide` (unknown: no rows at the last update); where
+        the rule reads "not settled", the level's last verdict stands while the window's medians agree with it
+        (:func:`lexalm.status.stands`)."""
         out = []
         last = self._state.figures
         for k, level in enumerate(self._levels):
@@ -380,7 +382,11 @@ class HierarchicalALM(Optimizer):
             elif not history:  # figures without a history (a format-1 checkpoint): the rule starts over from them
                 figures = [last[n].floats() for n in level if last[n].rows > 0]
                 history = (Point(self.outer_iteration, (), max(f[3] for f in figures), max(f[1] for f in figures)),)
-            out.append(decide(history, self.feasibility_tol))
+            status, shift, violation = decide(history, self.feasibility_tol)
+            verdict = self._state.verdicts[k] if k < len(self._state.verdicts) else ""
+            if status == "not settled" and stands(verdict, history, self.feasibility_tol):
+                status = verdict  # type: ignore[assignment]
+            out.append((status, shift, violation))
         return out
 
     # ------------------------------------------------------------------ checkpoints
@@ -430,6 +436,7 @@ class HierarchicalALM(Optimizer):
             "multipliers": {n: t.dump() for n, t in self._tables.items()},
             "last_update": {n: {"figures": s.values.clone(), "rows": s.rows} for n, s in self._state.figures.items()},
             "history": [dump_history(h) for h in self._state.history],
+            "verdicts": list(self._state.verdicts),
         }
 
     def _load(self, state_dict: Mapping[str, Any]) -> None:
@@ -490,13 +497,17 @@ class HierarchicalALM(Optimizer):
                 raise ValueError(f"state dict 'last_update' entry {n!r} is malformed: {entry!r:.120}")  # fmt: skip
             figures[n] = RowStats(s.to(device=self._device), r)
         history = load_history(state.get("history"), len(self._levels), i)
+        verdicts = state.get("verdicts", [])  # absent before lexalm 0.3: the rule starts without verdicts
+        if (not isinstance(verdicts, (list, tuple)) or len(verdicts) not in (0, len(self._levels))
+                or any(v not in ("", *VERDICTS) for v in verdicts)):  # fmt: skip
+            raise ValueError(f"state dict 'verdicts' must give one of '', {VERDICTS} per level, got {verdicts!r:.120}")
         penalties = self._penalties_at(i, settled.schedules if settled else None)
         _warn(settled)  # before the writes: an error changes nothing
         self.optimizer.load_state_dict(state["optimizer"])  # validates before it writes
         self._settle(settled)
         for n, checked in tables.items():
             self._tables[n].load(checked)
-        self._state = OuterState(i, figures, history)
+        self._state = OuterState(i, figures, history, tuple(verdicts))
         self._penalties.set(penalties)
 
     # ------------------------------------------------------------------ the variant's hooks
@@ -579,15 +590,19 @@ class HierarchicalALM(Optimizer):
         names = list(figures)
         values = torch.stack([figures[n].values.double() for n in names]).tolist()  # one host sync
         floats = dict(zip(names, values))
-        history = []
+        history, verdicts = [], []
         for k, level in enumerate(self._levels):
             old = self._state.history[k] if k < len(self._state.history) else ()
+            verdict = self._state.verdicts[k] if k < len(self._state.verdicts) else ""
             given = [floats[n] for n in level if figures[n].rows > 0]
             if given:  # a level given no rows adds nothing to its history
                 point = Point(self.outer_iteration + 1, rates[k], max(f[3] for f in given), max(f[1] for f in given))
                 old = keep((*old, point))
+                status = decide(old, self.feasibility_tol)[0]
+                verdict = status if status in VERDICTS else verdict
             history.append(old)
-        return OuterState(self.outer_iteration + 1, figures, tuple(history))
+            verdicts.append(verdict)
+        return OuterState(self.outer_iteration + 1, figures, tuple(history), tuple(verdicts))
 
     def _scaled(self, name: str, rows: Rows, term: Tensor) -> Tensor:
         """A block's term over ``rows`` (reduced by :func:`_own`) times its :func:`lexalm.weights.term_scale`."""

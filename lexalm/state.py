@@ -24,15 +24,18 @@ class OuterState:
         figures: Per block, the report figures of the rows given at the last update.
         history: Per level, its figures at past updates, as far as the status rule needs them
             (:func:`lexalm.status.keep`).
+        verdicts: Per level, the last verdict the status rule reached at an update (``"feasible"`` or
+            ``"infeasible"``; ``""`` before any): it stands while the rule reads "not settled".
     """
 
     iteration: int = 0
     figures: Mapping[str, RowStats] = field(default_factory=dict)
     history: tuple[tuple[Point, ...], ...] = ()
+    verdicts: tuple[str, ...] = ()
 
     def to(self, device: torch.device | str) -> OuterState:
         figures = {n: s.to(device) for n, s in self.figures.items()}
-        return OuterState(self.iteration, figures, self.history)
+        return OuterState(self.iteration, figures, self.history, self.verdicts)
 
 
 class Penalties:

@@ -28,6 +28,16 @@ fit (noisy inner solves widen it). Then
 - **unknown**: no figures (no update yet, no rows at the last one, or figures that
   are not finite).
 
+A "feasible" verdict, once reached at an update, stands where the rule reads "not
+settled" as long as the medians of the window's shifts and violations stay at most
+``tol`` (:func:`stands`): one spike of a stochastic inner loop widens the fit's
+uncertainty for half a run, but not the medians, so the status no longer flickers
+between feasible and not settled. An "infeasible" verdict does not stand: it rests on an
+extrapolation, and a feasible level's lag above ``tol`` looks the same until the fit
+tells them apart (made to stand, a wrong early verdict on the quickstart's cap lasted 13
+updates instead of 1). The limits printed beside a status are the current fit's.
+"Unknown" always shows.
+
 This is a heuristic built on the theory's asymptotics, not a theorem: a level whose
 figures follow another law than :math:`y_\infty + b x_i` over the window can be
 misread; the limits and their uncertainties are printed beside the current values so
@@ -50,9 +60,10 @@ from typing import Literal
 
 import torch
 
-__all__ = ["Limit", "Point", "Status", "decide", "keep", "limit"]
+__all__ = ["VERDICTS", "Limit", "Point", "Status", "decide", "keep", "limit", "stands"]
 
 Status = Literal["feasible", "infeasible", "not settled", "unknown"]
+VERDICTS = ("feasible", "infeasible")  # the rule's verdicts (a feasible one stands while the medians agree)
 
 SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
 MIN_POINTS = 3  # for a fit
@@ -207,6 +218,17 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
     if settling or there:
         return "feasible", shift, violation
     return "not settled", shift, violation
+
+
+def stands(verdict: str, points: Sequence[Point], tol: float) -> bool:
+    """Whether an earlier verdict still stands where :func:`decide` reads "not settled": a feasible one while the
+    medians of the window's shifts and violations are at most ``tol`` (the figures are there already); an
+    infeasible one never (it rests on an extrapolation, and a feasible level's lag above ``tol`` looks the same
+    until the fit tells them apart)."""
+    use = window(points)
+    if verdict != "feasible" or not use:
+        return False
+    return statistics.median(p.shift for p in use) <= tol and statistics.median(p.violation for p in use) <= tol
 
 
 def _reached(fit: Limit, y: Sequence[float]) -> bool:

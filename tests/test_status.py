@@ -6,6 +6,7 @@ two-interval problem, with exact inner solves and the default schedules; hand-ma
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -148,3 +149,47 @@ def test_a_jump_of_the_last_points_is_not_read_as_a_limit():
     assert status == "not settled"
     steady = [Point(i + 1, (1 / (3 * (i + 2)),), 1.0 + 0.5 / (i + 2), 1.0 + 0.5 / (i + 2)) for i in range(15)]
     assert decide(steady, 1e-3)[0] == "infeasible"  # a trend toward 1 that the window shows still is one
+
+
+def _fed(seq, alm=None):
+    """A two-level ALM fed the top level's residual ``seq`` directly (the low level violated by 1 throughout)."""
+    x = torch.zeros(1, requires_grad=True)
+    alm = alm or HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("top", cones.Nonpositive(), priority=0, shape=(1,)),
+        ConstraintBlock("low", cones.Nonnegative(), priority=1, shape=(1,))])  # fmt: skip
+    statuses = []
+    for r in seq:
+        alm.update_multipliers({"top": torch.tensor([r]), "low": torch.tensor([-1.0])})
+        statuses.append(alm.report().levels[0].status)
+    return alm, statuses
+
+
+NOISY = [-1.0] * 12 + [0.004, -1.0, 0.004, -1.0] + [0.004] * 3 + [-1.0] * 14  # spikes 4x tol, then a stretch above
+
+
+def test_a_verdict_stands_through_a_noisy_window_while_the_medians_agree():
+    """Feasible (shift 0) for 12 updates, then spikes of 4e-3 every other update: the fit's uncertainty widens
+    and the rule alone reads not settled at updates 15 and 16 (before: the report said so, a flicker counted as a
+    status change); the medians are still 0, so the feasible verdict stands. Three updates above tol in a row
+    reverse it; that infeasible verdict does not stand (updates 21-27, the rule not settled, read not settled),
+    and once the window's figures are back at 0 the level reads feasible again."""
+    _, statuses = _fed(NOISY)
+    assert statuses[7:16] == ["feasible"] * 9  # updates 8-16
+    assert statuses[16] == "infeasible"  # update 17, the third spike in four
+    assert statuses[20] == "not settled"  # update 21: the rule is not sure, and an infeasible verdict never stands
+    assert statuses[-1] == "feasible"
+    assert sum(a != b for a, b in itertools.pairwise(statuses[9:])) == 3
+
+
+def test_verdicts_travel_with_the_state_dict_and_bad_ones_are_refused():
+    alm, statuses = _fed(NOISY[:15])
+    state = alm.state_dict()
+    assert state["verdicts"] == ["feasible", "infeasible"]
+    fresh, _ = _fed([])
+    fresh.load_state_dict(state)
+    assert fresh.report().levels[0].status == statuses[-1] == "feasible"
+    for bad in (["feasible"], ["maybe", ""], "feasible"):
+        other, _ = _fed([])
+        with pytest.raises(ValueError, match="'verdicts' must give one of"):
+            other.load_state_dict({**state, "verdicts": bad})
+        assert other.outer_iteration == 0
