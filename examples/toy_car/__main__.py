@@ -19,6 +19,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from .config import Config, TrainConfig, preset
 from .dataset import load_or_generate
 from .evaluate import metrics, required_deceleration, rollout
 from .expert import Expert
-from .train import METHODS, Data, ResumeError, train
+from .train import METHODS, Data, ResumeError, slow_bf16, train
 
 COLUMNS = {"expert": "Expert Controller", "hierarchical": "Hierarchical IALM",
            "acc_only": "Only Total Acceleration Constraint", "flat": "Both Constraints at Same Level"}  # fmt: skip
@@ -138,6 +139,8 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = dataclasses.replace(
         cfg, train=override(cfg.train, args.set + ([f"precision={args.precision}"] if args.precision else []))
     )
+    if cfg.train.precision == "bf16" and (why := slow_bf16(args.device)) is not None:
+        warnings.warn(why, RuntimeWarning, stacklevel=1)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     with hold(out) if rank == 0 else contextlib.nullcontext():

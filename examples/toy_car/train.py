@@ -61,6 +61,21 @@ def mlp(hidden: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def slow_bf16(device: str | torch.device) -> str | None:
+    """Why bfloat16 autocast would be slow on ``device`` (a CPU without AVX512-BF16 or AMX emulates bfloat16 matrix
+    products: many times slower than float32, see benchmarks/README.md), or None (native, or not known)."""
+    if torch.device(device).type != "cpu":
+        return None
+    native = [getattr(torch.cpu, f"_is_{kind}_supported", None) for kind in ("avx512_bf16", "amx_tile")]
+    if any(f is None for f in native) or any(f() for f in native):  # type: ignore[misc]
+        return None
+    return (
+        f"--precision bf16 on a CPU without AVX512-BF16 or AMX (torch's CPU capability: "
+        f"{torch.backends.cpu.get_cpu_capability()}): bfloat16 matrix products are emulated and a step is many times "
+        "slower than in fp32; use --precision fp32 on this machine"
+    )
+
+
 class Policy(nn.Module):
     """observation -> (a, tau): the MLP predicts standardized actions.
 

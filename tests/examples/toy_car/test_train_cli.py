@@ -171,3 +171,19 @@ def test_the_inner_learning_rate_is_a_cosine_restarted_every_outer_iteration(tmp
     f = tc.inner_lr_final
     want = [tc.lr * (f + (1 - f) * 0.5 * (1 + math.cos(math.pi * k / tc.inner))) for k in range(tc.inner)] * 2
     assert seen == pytest.approx(want, rel=1e-12)
+
+
+def test_bf16_on_a_cpu_without_native_bfloat16_is_named(monkeypatch):
+    """On a CPU without AVX512-BF16 or AMX, bfloat16 matrix products are emulated (the 4x512 step measured 4.8 s
+    against 0.22 s in fp32 on an AVX2-only AMD EPYC): the run says so instead of running 20x slower in silence."""
+    import torch
+
+    from examples.toy_car.train import slow_bf16
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    why = slow_bf16("cpu")
+    assert why is not None and "without AVX512-BF16 or AMX" in why and "--precision fp32" in why
+    assert slow_bf16("cuda") is None
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert slow_bf16("cpu") is None
