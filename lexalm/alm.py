@@ -599,7 +599,10 @@ class HierarchicalALM(Optimizer):
                 point = Point(self.outer_iteration + 1, rates[k], max(f[3] for f in given), max(f[1] for f in given))
                 old = keep((*old, point))
                 status = decide(old, self.feasibility_tol)[0]
-                verdict = status if status in VERDICTS else verdict
+                if status in VERDICTS:
+                    verdict = status
+                elif not stands(verdict, old, self.feasibility_tol):
+                    verdict = ""  # a verdict that lapsed does not come back
             history.append(old)
             verdicts.append(verdict)
         return OuterState(self.outer_iteration + 1, figures, tuple(history), tuple(verdicts))

@@ -24,8 +24,9 @@ class OuterState:
         figures: Per block, the report figures of the rows given at the last update.
         history: Per level, its figures at past updates, as far as the status rule needs them
             (:func:`lexalm.status.keep`).
-        verdicts: Per level, the last verdict the status rule reached at an update (``"feasible"`` or
-            ``"infeasible"``; ``""`` before any): it stands while the rule reads "not settled".
+        verdicts: Per level, the verdict the status rule reached at an update (``"feasible"`` or
+            ``"infeasible"``) while it stands (:func:`lexalm.status.stands`); ``""`` before any and once it
+            lapsed.
     """
 
     iteration: int = 0

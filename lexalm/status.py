@@ -28,15 +28,17 @@ fit (noisy inner solves widen it). Then
 - **unknown**: no figures (no update yet, no rows at the last one, or figures that
   are not finite).
 
-A "feasible" verdict, once reached at an update, stands where the rule reads "not
-settled" as long as the medians of the window's shifts and violations stay at most
-``tol`` (:func:`stands`): one spike of a stochastic inner loop widens the fit's
-uncertainty for half a run, but not the medians, so the status no longer flickers
-between feasible and not settled. An "infeasible" verdict does not stand: it rests on an
-extrapolation, and a feasible level's lag above ``tol`` looks the same until the fit
-tells them apart (made to stand, a wrong early verdict on the quickstart's cap lasted 13
-updates instead of 1). The limits printed beside a status are the current fit's.
-"Unknown" always shows.
+A verdict, once reached at an update, stands where the rule reads "not settled" while
+the window's medians agree with it (:func:`stands`): one spike of a stochastic inner
+loop widens the fit's uncertainty for half a run, but not the medians, so the status
+no longer flickers. A feasible verdict stands while the medians of the shifts and
+violations are within ``tol``; an infeasible one while the median shift of the window's
+newer half is above ``tol`` and has not fallen below 0.9 of the older half's — a
+feasible level's lag, which a fit can take for infeasibility, falls with its rates
+(made to stand on the median alone, a wrong early verdict on the quickstart's cap
+lasted 13 updates; with the trend condition 2, against 1 without standing verdicts).
+A verdict that lapsed does not come back until the rule reaches it again. The limits
+printed beside a status are the current fit's. "Unknown" always shows.
 
 This is a heuristic built on the theory's asymptotics, not a theorem: a level whose
 figures follow another law than :math:`y_\infty + b x_i` over the window can be
@@ -69,6 +71,7 @@ SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
 MIN_POINTS = 3  # for a fit
 VERDICT_POINTS = 5  # for a verdict: a window of fewer points can follow the law's early transient
 DISTINCT = 1e-3  # a fit's column must differ from the span of the columns before it by this part of its norm
+HOLDS = 0.9  # an infeasible verdict stands while the newer half's median shift is at least this part of the older's
 REACH = 2.0  # a verdict's limit lies at most this many times the window's spread beyond its last value
 
 
@@ -221,14 +224,22 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
 
 
 def stands(verdict: str, points: Sequence[Point], tol: float) -> bool:
-    """Whether an earlier verdict still stands where :func:`decide` reads "not settled": a feasible one while the
-    medians of the window's shifts and violations are at most ``tol`` (the figures are there already); an
-    infeasible one never (it rests on an extrapolation, and a feasible level's lag above ``tol`` looks the same
-    until the fit tells them apart)."""
+    """Whether an earlier verdict still stands where :func:`decide` reads "not settled".
+
+    A feasible one while the medians of the window's shifts and violations are at most ``tol`` (the figures are
+    there already). An infeasible one while the median shift of the window's newer half is above ``tol`` and at
+    least :data:`HOLDS` of the older half's: an infeasible level's shift tends to a positive limit, while a
+    feasible level's lag above ``tol``, which can look the same to a fit, falls with its rates (to 0.71 of the
+    older half's median or less over a run's last half for rates falling like :math:`1/i` or faster).
+    """
     use = window(points)
-    if verdict != "feasible" or not use:
+    if verdict not in VERDICTS or len(use) < VERDICT_POINTS:
         return False
-    return statistics.median(p.shift for p in use) <= tol and statistics.median(p.violation for p in use) <= tol
+    if verdict == "feasible":
+        return statistics.median(p.shift for p in use) <= tol and statistics.median(p.violation for p in use) <= tol
+    half = len(use) // 2
+    older, newer = (statistics.median(p.shift for p in part) for part in (use[:half], use[half:]))
+    return newer > tol and newer >= HOLDS * older
 
 
 def _reached(fit: Limit, y: Sequence[float]) -> bool:

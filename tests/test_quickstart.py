@@ -20,7 +20,9 @@ def test_quickstart_runs_and_reports_the_hierarchy():
     out = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "quickstart.py")], capture_output=True, text=True, check=True
     ).stdout
-    assert "level 0 (priority 0): feasible" in out
+    # the cap is satisfiable: feasible, or not settled where its limit straddles tol (an AVX2 CPU's trajectory:
+    # shift 6.9e-4, limit 6.4e-4 +- 5.4e-3), never infeasible; the floor is infeasible
+    assert re.search(r"level 0 \(priority 0\): (feasible|not settled)", out), out
     assert "level 1 (priority 1): infeasible" in out
     # the floor misses by 0.3 on each of its 26 rows: shift sqrt(26) * 0.3 = 1.53, within 10% at this budget
     shift = float(

@@ -171,12 +171,13 @@ def test_a_verdict_stands_through_a_noisy_window_while_the_medians_agree():
     """Feasible (shift 0) for 12 updates, then spikes of 4e-3 every other update: the fit's uncertainty widens
     and the rule alone reads not settled at updates 15 and 16 (before: the report said so, a flicker counted as a
     status change); the medians are still 0, so the feasible verdict stands. Three updates above tol in a row
-    reverse it; that infeasible verdict does not stand (updates 21-27, the rule not settled, read not settled),
-    and once the window's figures are back at 0 the level reads feasible again."""
+    reverse it; back at 0, that infeasible verdict stands while the newer half's median shift holds (updates
+    21-22) and lapses once it falls (23-27 read not settled, as the rule does), and once the window's figures are
+    all 0 the level reads feasible again."""
     _, statuses = _fed(NOISY)
     assert statuses[7:16] == ["feasible"] * 9  # updates 8-16
     assert statuses[16] == "infeasible"  # update 17, the third spike in four
-    assert statuses[20] == "not settled"  # update 21: the rule is not sure, and an infeasible verdict never stands
+    assert statuses[20:27] == ["infeasible"] * 2 + ["not settled"] * 5  # updates 21-27
     assert statuses[-1] == "feasible"
     assert sum(a != b for a, b in itertools.pairwise(statuses[9:])) == 3
 
