@@ -65,7 +65,7 @@ import torch
 __all__ = ["VERDICTS", "Limit", "Point", "Status", "decide", "keep", "limit", "stands"]
 
 Status = Literal["feasible", "infeasible", "not settled", "unknown"]
-VERDICTS = ("feasible", "infeasible")  # the rule's verdicts (a feasible one stands while the medians agree)
+VERDICTS = ("feasible", "infeasible")  # the rule's verdicts (one stands while the window's medians agree: stands)
 
 SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
 MIN_POINTS = 3  # for a fit
