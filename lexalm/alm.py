@@ -371,8 +371,8 @@ class HierarchicalALM(Optimizer):
 
     def _decisions(self) -> list[tuple[Status, Limit, Limit]]:
         """Each level's status and limits by :func:`lexalm.status.decide` (unknown: no rows at the last update); where
-        the rule reads "not settled", the level's last verdict stands while the window's medians agree with it
-        (:func:`lexalm.status.stands`)."""
+        the rule reads "not settled", the level's verdict, if it still stood at the last update
+        (:func:`lexalm.status.stands`, applied in :meth:`_next_state`)."""
         out = []
         last = self._state.figures
         for k, level in enumerate(self._levels):
@@ -383,10 +383,8 @@ class HierarchicalALM(Optimizer):
                 figures = [last[n].floats() for n in level if last[n].rows > 0]
                 history = (Point(self.outer_iteration, (), max(f[3] for f in figures), max(f[1] for f in figures)),)
             status, shift, violation = decide(history, self.feasibility_tol)
-            verdict = self._state.verdicts[k] if k < len(self._state.verdicts) else ""
-            if status == "not settled" and stands(verdict, history, self.feasibility_tol):
-                status = verdict  # type: ignore[assignment]
-            out.append((status, shift, violation))
+            verdict = self._state.verdicts[k] if k < len(self._state.verdicts) else ""  # standing, as of the update
+            out.append((verdict if status == "not settled" and verdict else status, shift, violation))  # type: ignore[arg-type]
         return out
 
     # ------------------------------------------------------------------ checkpoints

@@ -477,8 +477,8 @@ class StagedALM(HierarchicalALM):
                         f"block of stage {stage}'s level, got {mask!r:.80}"
                     )
         seen, confirmed = ({n: m.cpu().clone() for n, m in masks[key].items()} for key in ("seen", "confirmed"))
+        lams = {n: multipliers.get(n) if isinstance(multipliers, Mapping) else None for n in level}
         for snap in window:
-            lams = {n: multipliers.get(n) if isinstance(multipliers, Mapping) else None for n in level}
             if set(snap) != level or any(not isinstance(t, Tensor) or not isinstance(lams[n], Tensor)
                                          or t.numel() != lams[n].numel() for n, t in snap.items()):  # fmt: skip
                 raise ValueError(f"state dict stage window entries must give one estimate table per block of stage "
