@@ -174,8 +174,8 @@ def test_the_inner_learning_rate_is_a_cosine_restarted_every_outer_iteration(tmp
 
 
 def test_bf16_on_a_cpu_without_native_bfloat16_is_named(monkeypatch):
-    """On a CPU without AVX512-BF16 or AMX, bfloat16 matrix products are emulated (the 4x512 step measured 4.8 s
-    against 0.22 s in fp32 on an AVX2-only AMD EPYC): the run says so instead of running 20x slower in silence."""
+    """On a CPU without AVX512-BF16 or AMX, bfloat16 matrix products are emulated (the 4x512 step 21.8x slower than
+    fp32 on an AVX2-only AMD EPYC, benchmarks/README.md): the run says so instead of crawling in silence."""
     import torch
 
     from examples.toy_car.train import slow_bf16
