@@ -1,6 +1,7 @@
 import dataclasses
 import json
 import os
+import warnings
 
 import pytest
 import torch
@@ -176,8 +177,6 @@ def test_the_inner_learning_rate_is_a_cosine_restarted_every_outer_iteration(tmp
 def test_bf16_on_a_cpu_without_native_bfloat16_is_named(monkeypatch):
     """On a CPU without AVX512-BF16 or AMX, bfloat16 matrix products are emulated (the 4x512 step 21.8x slower than
     fp32 on an AVX2-only AMD EPYC, benchmarks/README.md): the run says so instead of crawling in silence."""
-    import torch
-
     from examples.toy_car.train import slow_bf16
 
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
@@ -187,3 +186,17 @@ def test_bf16_on_a_cpu_without_native_bfloat16_is_named(monkeypatch):
     assert slow_bf16("cuda") is None
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
     assert slow_bf16("cpu") is None
+
+
+def test_the_cli_warns_before_a_bf16_run_on_such_a_cpu(monkeypatch, tmp_path):
+    """The warning reaches the command line (the run itself replaced: only the check before it is under test)."""
+    from examples.toy_car import __main__ as cli
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(cli, "run", lambda *args: {})
+    with pytest.warns(RuntimeWarning, match="without AVX512-BF16 or AMX"):
+        cli.main(["--preset", "tiny", "--precision", "bf16", "--out", str(tmp_path)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cli.main(["--preset", "tiny", "--out", str(tmp_path)])  # fp32: no warning
