@@ -16,8 +16,11 @@ fit (noisy inner solves widen it). Then
 - **infeasible**: the limit shift is above ``tol`` beyond its uncertainty by the fit
   over the window, the fit over its newer half puts it above ``tol`` too (a law the
   figures do not follow yet gives the two different limits; the newer half's fit
-  uses the first rate only), and the median of the shifts over the window
-  is above ``tol`` too;
+  uses the first rate only), the median of the shifts over the window
+  is above ``tol`` too, and so is the limit violation beyond its uncertainty (on an
+  infeasible level both tend to the level's optimal shift; a feasible level under
+  a noisy inner loop can keep a shift estimate above ``tol``, the noise of its
+  boundary rows, while its violation falls to 0 at some updates);
 - **feasible**: the limit shift and the limit violation are both below ``tol``
   beyond their uncertainties, by both fits (the current violation may still be above
   it: it falls with the rate), or the medians of the shifts and violations over the window
@@ -210,7 +213,8 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
     recent_shift = statistics.median(p.shift for p in use)  # robust to the spikes of stochastic inner solves
     recent_violation = statistics.median(p.violation for p in use)
     shifts, violations = [p.shift for p in use], [p.violation for p in use]
-    if shift.lower > tol and shift_new.value > tol and recent_shift > tol and _reached(shift, shifts):
+    above = shift.lower > tol and violation.lower > tol and shift_new.value > tol and recent_shift > tol
+    if above and _reached(shift, shifts):
         return "infeasible", shift, violation
     settling = (  # falls below tol
         max(shift.upper, violation.upper, shift_new.upper, violation_new.upper) <= tol

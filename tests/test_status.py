@@ -165,21 +165,43 @@ def _fed(seq, alm=None):
 
 
 NOISY = [-1.0] * 12 + [0.004, -1.0, 0.004, -1.0] + [0.004] * 3 + [-1.0] * 14  # spikes 4x tol, then a stretch above
+DIPS = [0.01] * 12 + [-1.0, 0.01, -1.0, 0.01] + [0.01] * 4 + [-1.0] * 14  # above tol with dips, then feasible
 
 
 def test_a_verdict_stands_through_a_noisy_window_while_the_medians_agree():
     """Feasible (shift 0) for 12 updates, then spikes of 4e-3 every other update: the fit's uncertainty widens
     and the rule alone reads not settled at updates 15 and 16 (before: the report said so, a flicker counted as a
     status change); the medians are still 0, so the feasible verdict stands. Three updates above tol in a row
-    reverse it; back at 0, that infeasible verdict stands while the newer half's median shift holds (updates
-    21-22) and lapses once it falls (23-27 read not settled, as the rule does), and once the window's figures are
-    all 0 the level reads feasible again."""
+    lapse it but do not make the level infeasible: its violations (0 at the spikes' gaps) cannot be fitted above
+    tol (before, update 17 read infeasible, of a level feasible again from update 20 on). Once the window's
+    figures are all 0 the level reads feasible again."""
     _, statuses = _fed(NOISY)
     assert statuses[7:16] == ["feasible"] * 9  # updates 8-16
-    assert statuses[16] == "infeasible"  # update 17, the third spike in four
-    assert statuses[20:27] == ["infeasible"] * 2 + ["not settled"] * 5  # updates 21-27
-    assert statuses[-1] == "feasible"
-    assert sum(a != b for a, b in itertools.pairwise(statuses[9:])) == 3
+    assert statuses[16:27] == ["not settled"] * 11  # updates 17-27
+    assert statuses[27:] == ["feasible"] * 6
+    assert sum(a != b for a, b in itertools.pairwise(statuses[9:])) == 2
+
+
+def test_an_infeasible_verdict_stands_through_dips_while_the_newer_half_holds():
+    """Above tol (1e-2) for 12 updates: infeasible from update 8. Two dips to feasible residuals at 13 and 15
+    widen the fits (the rule alone reads not settled at 13-24); the newer half's median shift holds, so the
+    verdict stands, also over the first updates back at a feasible residual (21-24), and lapses once that median
+    falls (25); the level reads feasible once the window's figures are 0 (29)."""
+    _, statuses = _fed(DIPS)
+    assert statuses[:7] == ["not settled"] * 7
+    assert statuses[7:24] == ["infeasible"] * 17  # updates 8-24
+    assert statuses[24:28] == ["not settled"] * 4 and statuses[28:] == ["feasible"] * 6
+    rule = [decide(alm_history, 1e-3)[0] for alm_history in _histories(DIPS)]
+    assert rule[12:24] == ["not settled"] * 12  # what stands() kept the verdict through
+
+
+def _histories(seq):
+    """The top level's status history after each update of :func:`_fed`."""
+    alm, out = _fed([])[0], []
+    for r in seq:
+        _fed([r], alm)
+        out.append(alm._state.history[0])
+    return out
 
 
 def test_verdicts_travel_with_the_state_dict_and_bad_ones_are_refused():

@@ -54,9 +54,12 @@ for _outer in range(30):
         alm.update_multipliers(residuals(model(x).squeeze(1)))
 
 # %%
-# What ``report()`` says: level 0 feasible, level 1 infeasible, its violation
-# minimized (0.3 on each of 26 rows in the limit, :math:`\sqrt{26}\cdot 0.3
-# \approx 1.53`); beside each current figure, the limit the status rule fits.
+# What ``report()`` says: level 1 infeasible, its violation minimized (0.3 on
+# each of 26 rows in the limit, :math:`\sqrt{26}\cdot 0.3 \approx 1.53`); level
+# 0 within the tolerance, read feasible, or not settled where the fitted limit of
+# its shift straddles the tolerance (this seed on a CPU without AVX-512, whose
+# rounding gives another Adam trajectory: the README's quickstart output); beside
+# each current figure, the limit the status rule fits.
 print(alm.report())
 
 # %%
