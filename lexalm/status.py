@@ -36,10 +36,13 @@ the window's medians agree with it (:func:`stands`): one spike of a stochastic i
 loop widens the fit's uncertainty for half a run, but not the medians, so the status
 no longer flickers. A feasible verdict stands while the medians of the shifts and
 violations are within ``tol``; an infeasible one while the median shift of the window's
-newer half is above ``tol`` and has not fallen below 0.9 of the older half's — a
-feasible level's lag, which a fit can take for infeasibility, falls with its rates
-(made to stand on the median alone, a wrong early verdict on the quickstart's cap
-lasted 13 updates; with the trend condition 2, against 1 without standing verdicts).
+newer half is above ``tol`` and has not fallen further than a feasible level's lag
+would: a lag, which a fit can take for infeasibility, falls with the level's rates, to
+:math:`r` of its median from one half of the window to the next; the shift must keep
+:math:`\sqrt r` of it, and at most 0.9 (made to stand on the median alone, a wrong early
+verdict on the quickstart's cap lasted 13 updates; with the trend condition 2, against 1
+without standing verdicts; with 0.9 alone, an infeasible band falling from 0.55 toward
+its 0.3 lapsed after a spike).
 A verdict that lapsed does not come back until the rule reaches it again. The limits
 printed beside a status are the current fit's. "Unknown" always shows.
 
@@ -74,7 +77,7 @@ SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
 MIN_POINTS = 3  # for a fit
 VERDICT_POINTS = 5  # for a verdict: a window of fewer points can follow the law's early transient
 DISTINCT = 1e-3  # a fit's column must differ from the span of the columns before it by this part of its norm
-HOLDS = 0.9  # an infeasible verdict stands while the newer half's median shift is at least this part of the older's
+HOLDS = 0.9  # the most of the older half's median shift that an infeasible verdict needs kept to stand (_holds)
 REACH = 2.0  # a verdict's limit lies at most this many times the window's spread beyond its last value
 
 
@@ -232,7 +235,7 @@ def stands(verdict: str, points: Sequence[Point], tol: float) -> bool:
 
     A feasible one while the medians of the window's shifts and violations are at most ``tol`` (the figures are
     there already). An infeasible one while the median shift of the window's newer half is above ``tol`` and at
-    least :data:`HOLDS` of the older half's: an infeasible level's shift tends to a positive limit, while a
+    least :func:`_holds` of the older half's: an infeasible level's shift tends to a positive limit, while a
     feasible level's lag above ``tol``, which can look the same to a fit, falls with its rates (to 0.71 of the
     older half's median or less over a run's last half for rates falling like :math:`1/i` or faster).
     """
@@ -243,7 +246,24 @@ def stands(verdict: str, points: Sequence[Point], tol: float) -> bool:
         return statistics.median(p.shift for p in use) <= tol and statistics.median(p.violation for p in use) <= tol
     half = len(use) // 2
     older, newer = (statistics.median(p.shift for p in part) for part in (use[:half], use[half:]))
-    return newer > tol and newer >= HOLDS * older
+    return newer > tol and newer >= _holds(use[:half], use[half:]) * older
+
+
+def _holds(older: Sequence[Point], newer: Sequence[Point]) -> float:
+    r"""The part of the older half's median shift that the newer half's must keep for an infeasible verdict to stand.
+
+    A feasible level's lag falls with its rates: from one half of the window to the next by at most about
+    :math:`r`, the largest ratio of a rate's newer median to its older one (the slowest rate). The verdict stands
+    while the shift keeps :math:`\sqrt r` of its median (the geometric middle between falling with the rate and
+    not falling), and at most :data:`HOLDS` of it: an infeasible level approaching its limit from above falls by
+    less than its rates do.
+    """
+    falls = []
+    for j in range(min(len(p.rates) for p in (*older, *newer))):
+        before = statistics.median(p.rates[j] for p in older)
+        if before > 0:
+            falls.append(statistics.median(p.rates[j] for p in newer) / before)
+    return min(HOLDS, math.sqrt(max(falls))) if falls else HOLDS
 
 
 def _reached(fit: Limit, y: Sequence[float]) -> bool:

@@ -14,7 +14,7 @@ import torch
 from problems import CASES, inner_solve, interval_run, make_alm, residuals, soc_ball_case
 
 from lexalm import ConstraintBlock, HierarchicalALM, cones
-from lexalm.status import Point, decide, keep, limit
+from lexalm.status import Point, decide, keep, limit, stands
 
 pytestmark = pytest.mark.convergence
 
@@ -193,6 +193,27 @@ def test_an_infeasible_verdict_stands_through_dips_while_the_newer_half_holds():
     assert statuses[24:28] == ["not settled"] * 4 and statuses[28:] == ["feasible"] * 6
     rule = [decide(alm_history, 1e-3)[0] for alm_history in _histories(DIPS)]
     assert rule[12:24] == ["not settled"] * 12  # what stands() kept the verdict through
+
+
+BAND = [0.564, 0.533, 0.512, 1.263, 0.745, 0.428, 0.402, 0.397]  # eq-cap-band's band, cosine, seed 1: updates 8-15
+BAND_RATES = [6.51e-4, 4.57e-4, 3.33e-4, 2.50e-4, 1.93e-4, 1.52e-4, 1.21e-4, 9.88e-5]
+
+
+def test_an_infeasible_level_approaching_its_limit_from_above_keeps_its_verdict():
+    """tests/practical.py's eq-cap-band under the cosine, seed 1: the band (infeasible, 0.3 a row in the limit)
+    falls from 0.55 toward 0.3 and spikes at update 11. Its newer half's median shift keeps 0.76 of the older
+    half's; before, an infeasible verdict stood only above 0.9 of it, so the band read not settled at updates
+    15-20 between two infeasible stretches. Its rate fell to 0.35 between the halves: a feasible level's lag
+    would have fallen as far, so the verdict stands (above the square root of that fall). A lag that does fall
+    with its rate lapses, and without rates the part kept is 0.9 still."""
+    points = [Point(i + 1, (1 / (3 * (i + 2) ** 3),), 0.6, 0.6) for i in range(7)]
+    points += [Point(8 + k, (r,), y, y) for k, (r, y) in enumerate(zip(BAND_RATES, BAND, strict=True))]
+    assert decide(points, 1e-3)[0] == "not settled"  # the spike widens the fits
+    assert stands("infeasible", points, 1e-3)
+    lag = [Point(p.iteration, p.rates, 300 * p.rates[0], 300 * p.rates[0]) for p in points]  # 0.2 -> 0.03
+    assert not stands("infeasible", lag, 1e-3)
+    bare = [Point(p.iteration, (), p.shift, p.violation) for p in points]
+    assert not stands("infeasible", bare, 1e-3)  # 0.76 < 0.9
 
 
 def _histories(seq):
