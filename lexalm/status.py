@@ -20,7 +20,12 @@ fit (noisy inner solves widen it). Then
   is above ``tol`` too, and so is the limit violation beyond its uncertainty (on an
   infeasible level both tend to the level's optimal shift; a feasible level under
   a noisy inner loop can keep a shift estimate above ``tol``, the noise of its
-  boundary rows, while its violation falls to 0 at some updates);
+  boundary rows, while its violation falls to 0 at some updates), and the shift
+  holds as a standing verdict's must (below: it does not fall from the window's
+  older half to its newer half the way a feasible level's lag falls with its
+  rates; a feasible level whose lag follows another law, the objective's pull on
+  the lowest level or the lag of a level further up, falls faster than its shift
+  could if it were infeasible);
 - **feasible**: the limit shift and the limit violation are both below ``tol``
   beyond their uncertainties, by both fits (the current violation may still be above
   it: it falls with the rate), or the medians of the shifts and violations over the window
@@ -88,8 +93,7 @@ class Point:
     Attributes:
         iteration: The outer iteration the update ended (1 for the first update).
         rates: The level's rates :math:`x_i` in the inner loop that produced the figures: the ratio of row weights
-            to the level above and to the level below (where there is one), and for the lowest level
-            :math:`1/\sum_j w_j`.
+            to the level below and from the level above, where there is one (:func:`lexalm.weights.level_rates`).
         shift: The level's largest shift estimate over the rows given.
         violation: The level's largest violation over the rows given.
     """
@@ -217,7 +221,7 @@ def decide(points: Sequence[Point], tol: float) -> tuple[Status, Limit, Limit]:
     recent_violation = statistics.median(p.violation for p in use)
     shifts, violations = [p.shift for p in use], [p.violation for p in use]
     above = shift.lower > tol and violation.lower > tol and shift_new.value > tol and recent_shift > tol
-    if above and _reached(shift, shifts):
+    if above and _reached(shift, shifts) and _holding(use):
         return "infeasible", shift, violation
     settling = (  # falls below tol
         max(shift.upper, violation.upper, shift_new.upper, violation_new.upper) <= tol
@@ -244,9 +248,15 @@ def stands(verdict: str, points: Sequence[Point], tol: float) -> bool:
         return False
     if verdict == "feasible":
         return statistics.median(p.shift for p in use) <= tol and statistics.median(p.violation for p in use) <= tol
+    return statistics.median(p.shift for p in use[len(use) // 2 :]) > tol and _holding(use)
+
+
+def _holding(use: Sequence[Point]) -> bool:
+    """Whether the median shift of the window's newer half keeps :func:`_holds` of the older half's: it does not
+    fall the way a feasible level's lag falls with its rates."""
     half = len(use) // 2
     older, newer = (statistics.median(p.shift for p in part) for part in (use[:half], use[half:]))
-    return newer > tol and newer >= _holds(use[:half], use[half:]) * older
+    return newer >= _holds(use[:half], use[half:]) * older
 
 
 def _holds(older: Sequence[Point], newer: Sequence[Point]) -> float:
