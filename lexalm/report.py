@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, get_args
 
 import torch
 from torch import Tensor
@@ -222,7 +222,7 @@ class Report:
             out[f"level{lv.level}/shift_max"] = lv.shift_max
             out[f"level{lv.level}/shift_limit"] = lv.shift_limit
             out[f"level{lv.level}/violation_limit"] = lv.violation_limit
-            for status in ("feasible", "infeasible", "not settled"):
+            for status in get_args(Status):  # one flag per status, "unknown" too
                 out[f"level{lv.level}/{status.replace(' ', '_')}"] = float(lv.status == status)
         return out
 

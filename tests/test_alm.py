@@ -520,6 +520,8 @@ def test_default_penalties_per_level():
 def test_report_with_residuals_changes_nothing_and_moves_with_to():
     X, y, model, alm = make_mlp_run()
     assert [lv.status for lv in alm.report()] == ["unknown", "unknown"]
+    fresh = alm.report().to_dict()  # before, an unknown level's flags were all 0, "unknown" had none
+    assert fresh["level0/unknown"] == 1.0 and fresh["level0/feasible"] == fresh["level0/not_settled"] == 0.0
     run_mlp(X, y, model, alm, 2, seed=1)
     before = snapshot(alm)
     with torch.no_grad():
