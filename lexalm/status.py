@@ -48,6 +48,10 @@ would: a lag, which a fit can take for infeasibility, falls with the level's rat
 verdict on the quickstart's cap lasted 13 updates; with the trend condition 2, against 1
 without standing verdicts; with 0.9 alone, an infeasible band falling from 0.55 toward
 its 0.3 lapsed after a spike).
+Neither stands where the fits contradict it: a feasible verdict lapses once the fit over
+the window and the fit over its newer half both put a limit above ``tol`` beyond its
+uncertainty (a level whose violation was 0 while a level above lagged, and rises as
+that lag closes), an infeasible one once every fit puts both limits below ``tol``.
 A verdict that lapsed does not come back until the rule reaches it again. The limits
 printed beside a status are the current fit's. "Unknown" always shows.
 
@@ -82,7 +86,7 @@ SPREAD = 3.0  # the uncertainty is this many standard errors of the fitted limit
 MIN_POINTS = 3  # for a fit
 VERDICT_POINTS = 5  # for a verdict: a window of fewer points can follow the law's early transient
 DISTINCT = 1e-3  # a fit's column must differ from the span of the columns before it by this part of its norm
-HOLDS = 0.9  # the most of the older half's median shift that an infeasible verdict needs kept to stand (_holds)
+HOLDS = 0.9  # the most of the older half's median shift that an infeasible verdict needs kept (_holding)
 REACH = 2.0  # a verdict's limit lies at most this many times the window's spread beyond its last value
 
 
@@ -238,42 +242,42 @@ def stands(verdict: str, points: Sequence[Point], tol: float) -> bool:
     """Whether an earlier verdict still stands where :func:`decide` reads "not settled".
 
     A feasible one while the medians of the window's shifts and violations are at most ``tol`` (the figures are
-    there already). An infeasible one while the median shift of the window's newer half is above ``tol`` and at
-    least :func:`_holds` of the older half's: an infeasible level's shift tends to a positive limit, while a
-    feasible level's lag above ``tol``, which can look the same to a fit, falls with its rates (to 0.71 of the
-    older half's median or less over a run's last half for rates falling like :math:`1/i` or faster).
+    there already), unless the fits over the window and over its newer half both put a limit above ``tol``
+    beyond its uncertainty. An infeasible one, unless every fit puts both limits below ``tol``, while the median
+    shift of the window's newer half is above ``tol`` and keeps enough of the older half's (:func:`_holding`):
+    an infeasible level's shift tends to a positive limit, while a feasible level's lag
+    above ``tol``, which can look the same to a fit, falls with its rates.
     """
     use = window(points)
     if verdict not in VERDICTS or len(use) < VERDICT_POINTS:
         return False
+    newer = use[len(use) // 2 :]
+    fits, fits_new = _limits(use), _limits(newer, first_rate=True)  # as in decide: a verdict needs both
     if verdict == "feasible":
-        return statistics.median(p.shift for p in use) <= tol and statistics.median(p.violation for p in use) <= tol
-    return statistics.median(p.shift for p in use[len(use) // 2 :]) > tol and _holding(use)
+        medians = max(statistics.median(p.shift for p in use), statistics.median(p.violation for p in use))
+        contradicted = max(f.lower for f in fits) > tol and max(f.lower for f in fits_new) > tol
+        return medians <= tol and not contradicted
+    contradicted = max(f.upper for f in (*fits, *fits_new)) <= tol
+    return statistics.median(p.shift for p in newer) > tol and _holding(use) and not contradicted
 
 
 def _holding(use: Sequence[Point]) -> bool:
-    """Whether the median shift of the window's newer half keeps :func:`_holds` of the older half's: it does not
-    fall the way a feasible level's lag falls with its rates."""
-    half = len(use) // 2
-    older, newer = (statistics.median(p.shift for p in part) for part in (use[:half], use[half:]))
-    return newer >= _holds(use[:half], use[half:]) * older
-
-
-def _holds(older: Sequence[Point], newer: Sequence[Point]) -> float:
-    r"""The part of the older half's median shift that the newer half's must keep for an infeasible verdict to stand.
+    r"""Whether the median shift of the window's newer half keeps enough of the older half's for infeasibility.
 
     A feasible level's lag falls with its rates: from one half of the window to the next by at most about
-    :math:`r`, the largest ratio of a rate's newer median to its older one (the slowest rate). The verdict stands
-    while the shift keeps :math:`\sqrt r` of its median (the geometric middle between falling with the rate and
-    not falling), and at most :data:`HOLDS` of it: an infeasible level approaching its limit from above falls by
-    less than its rates do.
+    :math:`r`, the largest ratio of a rate's newer median to its older one (the slowest rate). An infeasible
+    level's shift tends to a positive limit and falls by less (approaching its limit from above). The shift must
+    keep :math:`\min(0.9, \sqrt r)` of its median (:data:`HOLDS`; the geometric middle between falling with the
+    slowest rate and not falling), 0.9 for a level without rates.
     """
+    older, newer = use[: len(use) // 2], use[len(use) // 2 :]
     falls = []
-    for j in range(min(len(p.rates) for p in (*older, *newer))):
+    for j in range(min(len(p.rates) for p in use)):
         before = statistics.median(p.rates[j] for p in older)
         if before > 0:
             falls.append(statistics.median(p.rates[j] for p in newer) / before)
-    return min(HOLDS, math.sqrt(max(falls))) if falls else HOLDS
+    part = min(HOLDS, math.sqrt(max(falls))) if falls else HOLDS
+    return statistics.median(p.shift for p in newer) >= part * statistics.median(p.shift for p in older)
 
 
 def _reached(fit: Limit, y: Sequence[float]) -> bool:

@@ -287,3 +287,15 @@ def test_a_feasible_level_below_an_infeasible_one_is_not_called_infeasible():
     )
     assert top[9:] == ["feasible"] * 21 and middle[9:] == ["infeasible"] * 21
     assert "infeasible" not in low and low[-1] == "feasible"
+
+
+def test_a_feasible_verdict_lapses_once_both_fits_put_the_violation_above_tol():
+    """x <= 0 over x >= 0.03, objective 1e4 (x - 1)^2 (exact solves): the floor is infeasible by 0.03, but the
+    objective holds x above 0.03 while the cap lags (x = 0.26 at update 16), so the floor's violation is 0 for
+    the first 24 updates and reads feasible; then the cap closes in and the floor's violation rises to 0.027.
+    Before, the feasible verdict stood to the end on the window's medians (ten of its sixteen points are 0),
+    and the report said "feasible: largest violation 0.0274". Both fits now put its limit above tol: the
+    verdict lapses (not settled)."""
+    _, floor = _exact_1d([(cones.Nonpositive(), 0.0), (cones.Nonnegative(), 0.03)],
+                         lambda x: 1e4 * (x - 1).square().sum())  # fmt: skip
+    assert floor[-1] == "not settled"
