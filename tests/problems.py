@@ -366,3 +366,32 @@ def interval_run(T: float, outer: int, schedules=None, c: float | None = None, d
         alm.update_multipliers({"high": torch.tensor([xv], dtype=dtype), "low": torch.tensor([xv - T], dtype=dtype)})
         reports.append(alm.report())
     return alm, reports
+
+
+def exact_1d(levels, objective, outer: int = 30) -> list[list[str]]:
+    """x in R (float64) under ``levels`` [(cone, offset)] (residual x - offset, priority = position), objective
+    ``objective(x)``, lexalm's defaults, LBFGS to convergence at every outer iteration; per level, its status
+    after each update."""
+    x = torch.zeros(1, dtype=torch.float64, requires_grad=True)
+    blocks = [ConstraintBlock(f"l{k}", cone, priority=k, shape=(1,), dtype=torch.float64)
+              for k, (cone, _) in enumerate(levels)]  # fmt: skip
+    opt = torch.optim.LBFGS([x], lr=1, max_iter=200, tolerance_grad=1e-12, tolerance_change=1e-14, history_size=20,
+                            line_search_fn="strong_wolfe")  # fmt: skip
+    alm = HierarchicalALM(opt, blocks)
+
+    def res():
+        return {f"l{k}": x - offset for k, (_, offset) in enumerate(levels)}
+
+    def closure():
+        alm.zero_grad()
+        loss = alm.lagrangian(objective(x), res())
+        loss.backward()
+        return loss
+
+    statuses = []
+    for _ in range(outer):
+        alm.step(closure)
+        with torch.no_grad():
+            alm.update_multipliers(res())
+        statuses.append([lv.status for lv in alm.report().levels])
+    return [list(s) for s in zip(*statuses, strict=True)]

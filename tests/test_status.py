@@ -11,7 +11,7 @@ import math
 
 import pytest
 import torch
-from problems import CASES, inner_solve, interval_run, make_alm, residuals, soc_ball_case
+from problems import CASES, exact_1d, inner_solve, interval_run, make_alm, residuals, soc_ball_case
 
 from lexalm import ConstraintBlock, HierarchicalALM, cones
 from lexalm.status import Point, decide, keep, limit, stands
@@ -239,34 +239,6 @@ def test_verdicts_travel_with_the_state_dict_and_bad_ones_are_refused():
         assert other.outer_iteration == 0
 
 
-def _exact_1d(levels, objective, outer=30):
-    """x in R (float64) under ``levels`` [(cone, offset)] (residual x - offset, priority = position), objective
-    ``objective(x)``, lexalm's defaults, LBFGS to convergence at every outer iteration; the statuses per update."""
-    x = torch.zeros(1, dtype=torch.float64, requires_grad=True)
-    blocks = [ConstraintBlock(f"l{k}", cone, priority=k, shape=(1,), dtype=torch.float64)
-              for k, (cone, _) in enumerate(levels)]  # fmt: skip
-    opt = torch.optim.LBFGS([x], lr=1, max_iter=200, tolerance_grad=1e-12, tolerance_change=1e-14, history_size=20,
-                            line_search_fn="strong_wolfe")  # fmt: skip
-    alm = HierarchicalALM(opt, blocks)
-
-    def res():
-        return {f"l{k}": x - offset for k, (_, offset) in enumerate(levels)}
-
-    def closure():
-        alm.zero_grad()
-        loss = alm.lagrangian(objective(x), res())
-        loss.backward()
-        return loss
-
-    statuses = []
-    for _ in range(outer):
-        alm.step(closure)
-        with torch.no_grad():
-            alm.update_multipliers(res())
-        statuses.append([lv.status for lv in alm.report().levels])
-    return [list(s) for s in zip(*statuses, strict=True)]
-
-
 def test_a_feasible_lowest_level_that_the_objective_pulls_against_is_not_called_infeasible():
     """x <= 100 over x >= 0, objective (x + 10)^2 (exact solves): both levels feasible at the answer x = 0, the
     floor active with multiplier 20. Its lowest-level penalty 5/(i+1) lets the objective pull its violation down
@@ -274,7 +246,7 @@ def test_a_feasible_lowest_level_that_the_objective_pulls_against_is_not_called_
     about a fifth from one half of the window to the next, faster than an infeasible level's can. Before the
     infeasible verdict asked the shift to hold (as a standing one must), the floor read infeasible from update 8
     to 30."""
-    _, floor = _exact_1d([(cones.Nonpositive(), 100.0), (cones.Nonnegative(), 0.0)], lambda x: (x + 10).square().sum())
+    _, floor = exact_1d([(cones.Nonpositive(), 100.0), (cones.Nonnegative(), 0.0)], lambda x: (x + 10).square().sum())
     assert "infeasible" not in floor
 
 
@@ -282,7 +254,7 @@ def test_a_feasible_level_below_an_infeasible_one_is_not_called_infeasible():
     """x <= 1 over x >= 2 over x <= 1, objective x^2 (exact solves): levels 0 and 2 feasible, level 1 infeasible by
     1. Level 2's figures are level 0's (the same constraint), its lag set by the ratio of levels 1 and 0, which
     is not among level 2's rates; before the trend condition it read infeasible at updates 8-17."""
-    top, middle, low = _exact_1d(
+    top, middle, low = exact_1d(
         [(cones.Nonpositive(), 1.0), (cones.Nonnegative(), 2.0), (cones.Nonpositive(), 1.0)], lambda x: x.square().sum()
     )
     assert top[9:] == ["feasible"] * 21 and middle[9:] == ["infeasible"] * 21
@@ -296,6 +268,6 @@ def test_a_feasible_verdict_lapses_once_both_fits_put_the_violation_above_tol():
     Before, the feasible verdict stood to the end on the window's medians (ten of its sixteen points are 0),
     and the report said "feasible: largest violation 0.0274". Both fits now put its limit above tol: the
     verdict lapses (not settled)."""
-    _, floor = _exact_1d([(cones.Nonpositive(), 0.0), (cones.Nonnegative(), 0.03)],
+    _, floor = exact_1d([(cones.Nonpositive(), 0.0), (cones.Nonnegative(), 0.03)],
                          lambda x: 1e4 * (x - 1).square().sum())  # fmt: skip
     assert floor[-1] == "not settled"
