@@ -32,6 +32,16 @@ window's mean (an entry with a trend: its newest value) and the report's uncerta
 window's spread plus the remainder. This is a heuristic (a drift slower than the noise
 over the window passes it), not a guarantee; the exact rule above is unchanged.
 
+Where a level, shifted, touches a curved level above it at one point (two tangent balls; a
+half-space shifted onto a cone), the shifted problem has no multiplier and its ALM drifts. So a
+stage that ended on ``tol`` with a stationary inner solve hands its level's distance gradient on:
+the level's multipliers start at :math:`-w\hat s`, and the multipliers of the levels down to it,
+which then cancel in the gradient (a *null combination* :math:`\nu`), become a *pin*: at each
+later update with a stationary inner solve whose parameters moved by more than ``tol``,
+:math:`T\nu` is added with :math:`T = 1, 2, 4, \dots` while its round-off stays below
+:data:`PIN_ROUNDOFF` of ``grad_tol``. It changes no gradient on linear levels and pins the
+directions in which curved ones part (see the theory page).
+
 With ``objective_weight`` :math:`\omega = 0` (the default) a stage's shift is exact; a
 positive :math:`\omega` keeps the objective in play during the stages (useful when the
 inner solves are a few steps of Adam on a network that should not forget its task) at the
@@ -65,6 +75,7 @@ from .update import ChunkResult
 
 __all__ = ["STALL_WARNING", "Calm", "Capped", "StagedALM", "calm_window"]
 
+PIN_ROUNDOFF = 1e-2  # the pin grows while its round-off in the gradient stays below this part of grad_tol
 STALL_WARNING = 50  # a stage without max_stage_iterations warns once after this many outer iterations
 
 
@@ -215,6 +226,7 @@ class StagedALM(HierarchicalALM):
         self._calm: dict[int, float] = {}  # the levels whose stage ended on a calm window, and its spread
         self._shifts = {b.name: MultiplierTable(b, self._device, "shifts") for b in self.blocks}  # frozen shifts ŝ
         self._estimates = {b.name: MultiplierTable(b, self._device, "estimates") for b in self.blocks}  # the stage's
+        self._pin: _Pin | None = None  # the null combination of the last exactly solved stage
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -305,6 +317,7 @@ class StagedALM(HierarchicalALM):
                     table.allocate(self._tables[name].shape)  # type: ignore[arg-type]
                     table.write(chunk.index, chunk.estimate)
         if self._stage == len(self._levels):
+            self._grow_pin(self._progress.stationary(self._gradient(), self.grad_tol))
             return
         level = self._levels[self._stage]
         gaps = {n: [c for c in chunks if c.gap is not None] for n, chunks in results.items()}
@@ -315,6 +328,7 @@ class StagedALM(HierarchicalALM):
         given = self._progress.see({n: [(c.index, c.gap) for c in gaps[n]] for n in level}, shapes, self.tol)
         empty = all(shape[0] == 0 for shape in shapes.values())  # nothing to find: the stage is over
         stationary = self._progress.stationary(self._gradient(), self.grad_tol)
+        self._grow_pin(stationary)
         evidence = empty or (given and self._progress.confirmed_all() and missing <= self.tol and stationary)
         calm = None
         if not empty and given and self._progress.full:  # a window holds updates that gave every row
@@ -345,9 +359,44 @@ class StagedALM(HierarchicalALM):
                         value = calm.shifts[name].reshape(value.shape)
                     self._shifts[name].write(None, value.clone())
                 estimate.clear()
+            if evidence and not empty:
+                self._pin_stage(level)
             self._stage += 1
             self._stage_ends.append(self.outer_iteration)
             self._progress = _Progress(warned=self._progress.warned & {"gradients"})
+
+    def _pin_stage(self, level: Sequence[str]) -> None:
+        r"""At the end of an exactly solved stage: the level's multipliers start at its distance gradient
+        :math:`-w\hat s`, and the multipliers of the levels down to it, a null combination there, become the pin."""
+        for name in level:
+            self._tables[name].allocate(self._tables[name].shape or self._shifts[name].shape)  # type: ignore[arg-type]
+            self._tables[name].write(None, -self.distance_weight * self._shifts[name].values)  # type: ignore[operator]
+        combination = {n: t.values.clone() for n, t in self._tables.items()
+                       if self._level_of[n] <= self._stage and t.values is not None and t.values.numel()}  # fmt: skip
+        self._pin = _Pin(combination, 1.0, self._parameters())
+
+    def _grow_pin(self, stationary: bool) -> None:
+        """Add the pin at its scale and double the scale, where the inner solve was stationary, the parameters moved
+        by more than ``tol`` since the last update and the doubled pin's round-off in the gradient (its largest
+        entry times the dtype's eps) stays below :data:`PIN_ROUNDOFF` of ``grad_tol``."""
+        pin = self._pin
+        if pin is None:
+            return
+        now, before = self._parameters(), pin.params
+        pin.params = now
+        if not stationary or before is None or not pin.combination:
+            return
+        moved = max((float((a - b).abs().max()) for a, b in zip(now, before, strict=True) if a.numel()), default=0.0)
+        size = max(float(v.abs().max()) * torch.finfo(v.dtype).eps for v in pin.combination.values())
+        if moved <= self.tol or 2 * pin.scale * size > PIN_ROUNDOFF * self.grad_tol:
+            return
+        for name, v in pin.combination.items():
+            table = self._tables[name]
+            table.write(None, table.values + pin.scale * v.reshape(table.values.shape))  # type: ignore[union-attr]
+        pin.scale *= 2
+
+    def _parameters(self) -> list[Tensor]:
+        return [p.detach().clone() for g in self.optimizer.param_groups for p in g["params"]]
 
     def _gradient(self) -> float | None:
         """The gradient norm at the last :meth:`step` since the last update, else of the parameters' ``.grad`` now
@@ -408,6 +457,9 @@ class StagedALM(HierarchicalALM):
             "capped": {str(k): list(v) for k, v in self._capped.items()},
             "calm": {str(k): v for k, v in self._calm.items()},
             "window": [{n: t.clone() for n, t in snap.items()} for snap in self._progress.window],
+            "pin": None if self._pin is None else {
+                "combination": {n: t.clone() for n, t in self._pin.combination.items()}, "scale": self._pin.scale,
+                "params": None if self._pin.params is None else [t.clone() for t in self._pin.params]},
         }  # fmt: skip
         return state
 
@@ -439,12 +491,45 @@ class StagedALM(HierarchicalALM):
                 raise ValueError(f"state dict {key} are for blocks {sorted(saved)}, this StagedALM's: {sorted(tables)}")
             checked[key] = {n: tables[n].check(v) for n, v in saved.items()}
         progress, capped, calm = self._checked_evidence(state_dict, stage)
+        pin = self._checked_pin(state_dict, stages.get("pin"), stage)
         super()._load(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
                 tables[n].load(value)
         self._stage, self._stage_ends = stage, list(ends)
-        self._progress, self._capped, self._calm = progress, capped, calm
+        self._progress, self._capped, self._calm, self._pin = progress, capped, calm, pin
+
+    def _checked_pin(self, state_dict: Mapping[str, Any], saved: object, stage: int) -> _Pin | None:
+        """The pin from a state dict (absent in older ones: none): tables shaped as the multipliers of blocks of
+        ended stages, a scale >= 1, and the parameters at the last update (shaped as the optimizer's)."""
+        if saved is None:
+            return None
+        try:
+            combination, scale = dict(saved["combination"]), float(saved["scale"])  # type: ignore[index]
+            params = saved.get("params")  # type: ignore[union-attr]
+        except (TypeError, ValueError, KeyError, AttributeError) as err:
+            raise ValueError(f"state dict stage pin is malformed ({err!r})") from None
+        mine = [p for g in self.optimizer.param_groups for p in g["params"]]
+        if params is not None and (
+            not isinstance(params, (list, tuple))
+            or len(params) != len(mine)
+            or any(not isinstance(t, Tensor) or t.shape != p.shape for t, p in zip(params, mine, strict=False))
+        ):
+            raise ValueError(f"state dict stage pin parameters must be {len(mine)} tensors shaped as the optimizer's "
+                             "parameters")  # fmt: skip
+        if not (math.isfinite(scale) and scale >= 1):
+            raise ValueError(f"state dict stage pin scale must be finite and >= 1, got {scale!r}")
+        multipliers, out = state_dict.get("multipliers"), {}
+        for n, t in combination.items():
+            lam = multipliers.get(n) if isinstance(multipliers, Mapping) else None
+            if n not in self._blocks or self._level_of[n] >= stage or not isinstance(t, Tensor) or \
+                    not t.is_floating_point() or not bool(torch.isfinite(t).all()) or \
+                    not isinstance(lam, Tensor) or t.numel() != lam.numel():  # fmt: skip
+                raise ValueError(f"state dict stage pin entry {n!r} must be a finite tensor shaped as the multipliers "
+                                 f"of a block whose stage has ended (before stage {stage})")  # fmt: skip
+            out[n] = t.to(self._device, self._blocks[n].dtype).clone()
+        kept = None if params is None else [t.detach().to(p.device, p.dtype).clone() for t, p in zip(params, mine)]
+        return _Pin(out, scale, kept)
 
     def _checked_evidence(
         self, state_dict: Mapping[str, Any], stage: int
@@ -556,6 +641,16 @@ class _Progress:
         if kind not in self.warned:
             warnings.warn(message, category, stacklevel=caller_level())
             self.warned.add(kind)
+
+
+@dataclass
+class _Pin:
+    """The multipliers' null combination at the end of the last exactly solved stage, the scale it is added at
+    next, and the parameters at the last outer update (to tell whether the iterate still moves)."""
+
+    combination: dict[str, Tensor]
+    scale: float = 1.0
+    params: list[Tensor] | None = None
 
 
 class Calm(NamedTuple):

@@ -74,3 +74,25 @@ def random_levels(rng: np.random.Generator, n: int, num_levels: int) -> list[QPL
             G[0], h[0] = -prev.G[0], -prev.h[0] - 1.0
         levels.append(QPLevel(A, A @ x0, G, h))
     return levels
+
+
+def touching(M: np.ndarray, a: np.ndarray, r: float, V: np.ndarray, h: np.ndarray, c: np.ndarray):
+    """The answer of: ``||M x - a|| <= r`` (feasible) over ``V M x - h <= 0`` (infeasible), objective
+    ``0.5||x - c||^2``, with ``M`` of full row rank.
+
+    Both levels act on ``y = M x`` alone. Level 1's closest-feasible problem, min ``||(V y - h)_+||^2`` over the
+    ball, is strictly convex in ``y`` where a row is violated (it touches the ball at one point ``y*``, solved by
+    cvxpy in ``y``, a problem with regular multipliers); the answer is the projection of ``c`` onto
+    ``{x : M x = y*}``, in closed form. (Solving the last step by cvxpy, frozen shift and all, would meet the
+    tangency that has no multiplier: its interior-point iterates are accurate to about 1e-5 only.)
+
+    Returns:
+        x, the level's optimal violation norm, and ``y*``.
+    """
+    import cvxpy as cp
+
+    y, s = cp.Variable(a.size), cp.Variable(h.size)
+    cp.Problem(cp.Minimize(cp.sum_squares(s)), [cp.norm(y - a) <= r, V @ y - h <= s]).solve(**SOLVER)
+    ys = y.value
+    x = c + M.T @ np.linalg.solve(M @ M.T, ys - M @ c)
+    return x, float(np.linalg.norm(np.maximum(V @ ys - h, 0))), ys

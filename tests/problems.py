@@ -289,7 +289,7 @@ def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -
     CPU driver (MKL's gelsy) gives [[1, 1, 0], [1, 1, 0], [0, 0, 1]] rank 1 on some calls and rank 2 on others
     (measured: both within 200 identical calls), and rank 1 drops its third direction: that stalled case 7's
     level-1 stage on CI. Stops when the gradient's largest entry is below 1e-12 (round-off
-    of float64 at penalties of 1e3), the Newton decrement is below 1e-24, or the line search finds no decrease.
+    of float64 at penalties of 1e3, or 1e-14 times the largest multiplier if that is more), the Newton decrement is below 1e-24, or the line search finds no decrease.
     """
     from torch.func import grad, hessian
 
@@ -297,9 +297,12 @@ def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -
         return alm.lagrangian(objective(case, v), residuals(case, v))
 
     v = x.detach().clone()
+    scale = max(
+        [1.0, *(float(alm.multipliers(b.name).abs().max()) for b in alm.blocks if b.shape and math.prod(b.shape))]
+    )
     for _ in range(iters):
         g = grad(f)(v)
-        if float(g.abs().max()) < 1e-12:
+        if float(g.abs().max()) < max(1e-12, 1e-14 * scale):  # and the round-off of multipliers of that size
             break
         step = -torch.linalg.pinv(hessian(f)(v), hermitian=True) @ g  # eigh-based: see the docstring
         slope = float(g @ step)
@@ -307,8 +310,10 @@ def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -
             step, slope = -g, -float(g @ g)
         if -slope < 1e-24:  # the Newton decrement: nothing left to gain in float64
             break
-        t, f0 = 1.0, float(f(v))
+        t, f0, g0 = 1.0, float(f(v)), float(g.norm())
         while t > 1e-12 and float(f(v + t * step)) > f0 + 1e-4 * t * slope + 1e-15 * abs(f0):
+            if float(grad(f)(v + t * step).norm()) <= (1 - 1e-4 * t) * g0:  # the value's round-off hides a decrease
+                break
             t *= 0.5
         if t <= 1e-12:
             break
@@ -395,3 +400,33 @@ def exact_1d(levels, objective, outer: int = 30) -> list[list[str]]:
             alm.update_multipliers(res())
         statuses.append([lv.status for lv in alm.report().levels])
     return [list(s) for s in zip(*statuses, strict=True)]
+
+
+def touching_case(seed: int, soc: bool = False, n: int = 4, k: int = 2) -> Case:
+    """A seeded random infeasible level that touches a curved feasible level above it at one point.
+
+    Level 0: ``||M x - a|| <= r`` (an elliptic cylinder in R^n, ``M`` k x n), as ``||M x - a|| - r <= 0`` or, with
+    ``soc``, as the second-order cone ``(r, M x - a)``; level 1: two rows ``V M x <= h``, the first one's
+    half-space missing the cylinder by 0.3 to 1. The shifted level-1 set meets the cylinder only where
+    ``M x = y*`` (a tangency in ``y = M x``: the shifted problem has no multiplier), the objective
+    ``0.5||x - c||^2`` picks the point along the other ``n - k`` directions. Exact answer: :func:`exact.touching`.
+    """
+    import numpy as np
+    from exact import touching
+
+    rng = np.random.default_rng(seed)
+    M, a, r = rng.normal(size=(k, n)), rng.normal(size=k), float(rng.uniform(0.5, 1.5))
+    V = rng.normal(size=(2, k))
+    h = np.array([V[0] @ a - r * np.linalg.norm(V[0]) - rng.uniform(0.3, 1.0),
+                  V[1] @ a + rng.uniform(-0.5, 0.5) * r * np.linalg.norm(V[1])])  # fmt: skip
+    c = rng.normal(size=n)
+    x, violation, _ = touching(M, a, r, V, h, c)
+    Mt, at = torch.tensor(M), torch.tensor(a)
+
+    def ball(x: Tensor) -> Tensor:
+        y = Mt.to(x.dtype) @ x - at.to(x.dtype)
+        return torch.cat([torch.tensor([r], dtype=x.dtype), y]) if soc else (y.norm() - r).reshape(1)
+
+    top = Block(0, cones.SecondOrder() if soc else NP, ball, (k + 1,) if soc else (1,))
+    low = Block(1, NP, lin((V @ M).tolist(), h.tolist()), (2,))
+    return Case(f"touch{'-soc' if soc else ''}-{seed}", c.tolist(), [top, low], x.tolist(), [0.0, violation])

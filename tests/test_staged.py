@@ -12,14 +12,14 @@ import warnings
 
 import pytest
 import torch
-from problems import CASE, CASES, Block, Case, objective, reached, run_staged, soc_ball_case
+from problems import CASE, CASES, Block, Case, objective, reached, run_staged, soc_ball_case, touching_case
 
 from lexalm import ConstraintBlock, StagedALM, cones
 
 pytestmark = pytest.mark.convergence
 
 F64 = torch.float64
-REGULAR = [c for c in CASES if c.name != "4"]  # case 4: see test_tangent_balls_are_slow below
+REGULAR = [c for c in CASES if c.name != "4"]  # case 4: see TOUCHING below
 
 
 def cylinder_case() -> Case:
@@ -103,17 +103,75 @@ def test_random_three_level_qps_reach_1e_6_within_100(case):
     assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=1e-6)
 
 
-@pytest.mark.parametrize("case", [CASE["4"], soc_ball_case()], ids=["4", "4-soc"])
-def test_tangent_balls_are_slow(case):
-    """What StagedALM does not do: when the lexicographic set is a tangency point (two balls touching), the
-    shifted problem has no Lagrange multipliers and its ALM is sublinear. The stage's shift is still exact and
-    the stage's solution is the answer; the last stage then drifts away by about 1e-2 (measured)."""
-    alm, xs = run_staged(case, 100)
+TOUCHING = [CASE["4"], soc_ball_case(), *(touching_case(seed, soc) for seed in range(3) for soc in (False, True))]
+
+
+@pytest.mark.parametrize("case", TOUCHING, ids=lambda c: c.name)
+def test_an_infeasible_level_touching_a_curved_level_reaches_1e_6_within_100(case):
+    """The shifted problem of a level that touches a ball or a cone above it has no Lagrange multiplier; before the
+    pin its last stage drifted from the stage's point to 2.5e-2 (case 4) and came back sublinearly (2.5e-2 after
+    100 outer iterations). Measured now: 1e-6 from outer iteration 25 to 33, every penalty 1e3."""
+    alm, xs = run_staged(case, 45)
     errs = errors(case, xs)
-    end_of_stage_1 = alm.stage_ends[1]
-    assert errs[end_of_stage_1 - 1] <= 1e-6  # the level-1 stage's solution is the answer
-    assert level_shift_norms(alm, case)[1] == pytest.approx(case.residuals[1], abs=1e-6)
-    assert 1e-4 < errs[-1] < 0.1  # the documented weakness; a fix would make this fail, on purpose
+    first = reached(errs, 1e-6)
+    assert first is not None and first <= 40, f"error {errs[-1]:.2e} after 45"
+    assert max(errs[first - 1 :]) <= 1e-6
+    assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=1e-8)
+    assert all(alm.penalty(f"b{k}") <= 1e4 for k in range(len(case.blocks)))
+
+
+def test_the_touching_cases_answer_is_the_closed_form_where_one_row_is_active():
+    """exact.touching against hand algebra: with only the infeasible row v.y <= h active, the closest point of the
+    ball ||y - a|| <= r is y* = a - r v/||v||, and the shift is v.y* - h."""
+    import numpy as np
+    from exact import touching
+
+    rng = np.random.default_rng(0)
+    M, a, r, c = rng.normal(size=(2, 4)), rng.normal(size=2), 0.8, rng.normal(size=4)
+    v = rng.normal(size=2)
+    V, h = np.stack([v, [0.0, 0.0]]), np.array([v @ a - r * np.linalg.norm(v) - 0.5, 10.0])
+    x, violation, y = touching(M, a, r, V, h, c)
+    assert y == pytest.approx(a - r * v / np.linalg.norm(v), abs=1e-7)
+    assert violation == pytest.approx(0.5, abs=1e-7)
+    assert M @ x == pytest.approx(y, abs=1e-9) and x - c == pytest.approx(M.T @ np.linalg.lstsq(M.T, x - c)[0])
+
+
+def test_an_exactly_solved_stage_hands_its_distance_gradient_to_the_next():
+    """Case 7: level 1's stage ends (exactly) with shift (2, 0); its multipliers start the last stage at -w * shift
+    (the distance term's gradient, so the Lagrangian's gradient does not jump), not at 0."""
+    from problems import iterate, newton_solve
+
+    alm, _ = run_staged(CASE["7"], 0, distance_weight=0.5)
+    x = alm.optimizer.param_groups[0]["params"][0]
+    while alm.stage < 2 and alm.outer_iteration < 20:
+        iterate(alm, CASE["7"], x, 1, newton_solve)
+    assert alm.stage == 2 and alm.shift("b1").tolist() == pytest.approx([2.0, 0.0], abs=1e-8)
+    assert alm.multipliers("b1").tolist() == pytest.approx([-1.0, 0.0], abs=1e-8)
+
+
+def test_a_stage_ended_on_its_cap_hands_nothing_on():
+    """Without the evidence of an exact solve the next stage starts the level's multipliers at 0, as before."""
+    alm, _ = run_staged(CASE["7"], 4, max_stage_iterations=[1, 3], tol=1e-300)
+    assert alm.stage_ends == [1, 4]
+    assert alm.multipliers("b1").tolist() == [0.0, 0.0]
+
+
+def test_a_resumed_run_continues_the_pin_exactly():
+    """Case 4 saved in its last stage (the pin growing) and loaded into a new StagedALM continues bit for bit."""
+    from problems import iterate, newton_solve
+
+    case = CASE["4"]
+    alm, xs = run_staged(case, 12)
+    x = xs[-1].clone().requires_grad_(True)
+    blocks = [ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+              for k, b in enumerate(case.blocks)]  # fmt: skip
+    other = StagedALM(torch.optim.SGD([x], lr=0.0), blocks)
+    other.load_state_dict(alm.state_dict())
+    y = alm.optimizer.param_groups[0]["params"][0]
+    ahead = iterate(alm, case, y, 6, newton_solve)
+    resumed = iterate(other, case, x, 6, newton_solve)
+    assert [t.tolist() for t in resumed] == [t.tolist() for t in ahead]
+    assert errors(case, ahead)[-1] < 1e-3  # the pin at work: 2.5e-2 without it
 
 
 def test_max_stage_iterations_forces_the_stages():
