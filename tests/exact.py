@@ -83,8 +83,9 @@ def touching(M: np.ndarray, a: np.ndarray, r: float, V: np.ndarray, h: np.ndarra
     Both levels act on ``y = M x`` alone. Level 1's closest-feasible problem, min ``||(V y - h)_+||^2`` over the
     ball, is strictly convex in ``y`` where a row is violated (it touches the ball at one point ``y*``, solved by
     cvxpy in ``y``, a problem with regular multipliers); the answer is the projection of ``c`` onto
-    ``{x : M x = y*}``, in closed form. (Solving the last step by cvxpy, frozen shift and all, would meet the
-    tangency that has no multiplier: its interior-point iterates are accurate to about 1e-5 only.)
+    ``{x : M x = y*}``, in closed form. (cvxpy on the frozen-shift problem itself meets the tangency that has no
+    multiplier: Clarabel warns "inaccurate" and lands 9e-8 to 1e-7 from this answer on the seeds 0-2 of
+    :func:`problems.touching_case`.)
 
     Returns:
         x, the level's optimal violation norm, and ``y*``.

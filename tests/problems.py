@@ -288,8 +288,11 @@ def newton_solve(alm: HierarchicalALM, case: Case, x: Tensor, iters: int = 80) -
     objective-free stage of :class:`lexalm.StagedALM`; Armijo backtracking. Not ``torch.linalg.lstsq``: its default
     CPU driver (MKL's gelsy) gives [[1, 1, 0], [1, 1, 0], [0, 0, 1]] rank 1 on some calls and rank 2 on others
     (measured: both within 200 identical calls), and rank 1 drops its third direction: that stalled case 7's
-    level-1 stage on CI. Stops when the gradient's largest entry is below 1e-12 (round-off
-    of float64 at penalties of 1e3, or 1e-14 times the largest multiplier if that is more), the Newton decrement is below 1e-24, or the line search finds no decrease.
+    level-1 stage on CI. Stops when the gradient's largest entry is below 1e-12 (round-off of float64 at penalties
+    of 1e3), or below 1e-14 times the largest multiplier if that is more (StagedALM's pin makes them large), when
+    the Newton decrement is below 1e-24, or when the line search finds no decrease; a step whose value does not
+    pass Armijo's test is taken if it lowers the gradient's norm (at large multipliers the value's round-off hides
+    the decrease).
     """
     from torch.func import grad, hessian
 
