@@ -317,7 +317,8 @@ class StagedALM(HierarchicalALM):
                     table.allocate(self._tables[name].shape)  # type: ignore[arg-type]
                     table.write(chunk.index, chunk.estimate)
         if self._stage == len(self._levels):
-            self._grow_pin(self._progress.stationary(self._gradient(), self.grad_tol))
+            if self._pin is not None:  # (the gradient is read only for the pin)
+                self._grow_pin(self._progress.stationary(self._gradient(), self.grad_tol))
             return
         level = self._levels[self._stage]
         gaps = {n: [c for c in chunks if c.gap is not None] for n, chunks in results.items()}
