@@ -385,8 +385,9 @@ class StagedALM(HierarchicalALM):
             return
         now, before = self._parameters(), pin.params
         pin.params = now
-        if not stationary or before is None or not pin.combination:
-            return
+        if not stationary or before is None or not pin.combination or [a.shape for a in now] != [
+                b.shape for b in before]:  # fmt: skip
+            return  # (parameters added or reshaped since the last update: their movement is not known)
         moved = max((float((a - b).abs().max()) for a, b in zip(now, before, strict=True) if a.numel()), default=0.0)
         size = max(float(v.abs().max()) * torch.finfo(v.dtype).eps for v in pin.combination.values())
         if moved <= self.tol or 2 * pin.scale * size > PIN_ROUNDOFF * self.grad_tol:

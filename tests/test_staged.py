@@ -174,6 +174,23 @@ def test_a_resumed_run_continues_the_pin_exactly():
     assert errors(case, ahead)[-1] < 1e-3  # the pin at work: 2.5e-2 without it
 
 
+def test_a_parameter_group_added_in_the_last_stage_does_not_break_the_pin():
+    """Movement is unknown across a change of the parameters: that update does not grow the pin (before: zip(...,
+    strict=True) raised after the multipliers were written), the next one does."""
+    from problems import iterate, newton_solve
+
+    case = CASE["4"]
+    alm, _ = run_staged(case, 10)
+    x = alm.optimizer.param_groups[0]["params"][0]
+    scale = lambda: alm.state_dict()["stages"]["pin"]["scale"]  # noqa: E731
+    before = scale()
+    alm.optimizer.add_param_group({"params": [torch.zeros(2, dtype=F64, requires_grad=True)]})
+    iterate(alm, case, x, 1, newton_solve)
+    assert scale() == before
+    iterate(alm, case, x, 1, newton_solve)
+    assert scale() == 2 * before
+
+
 def test_max_stage_iterations_forces_the_stages():
     case = CASE["7"]
     alm, _ = run_staged(case, 7, max_stage_iterations=2, tol=1e-300)
