@@ -297,8 +297,9 @@ class StagedALM(HierarchicalALM):
             violation = block.cone.displacement(c)
             if level < self._stage:
                 s = self._shifts[name].gather(rows)
-                new = F.multiplier_update(c - s, lam, gamma, block.cone)
-                left = F.shift_estimate(c - s, lam, gamma, block.cone)  # what the shifted constraint still misses
+                shifted = c.to(s.dtype) - s  # in the block's dtype, as its shift is kept: no rounding gap between them
+                new = F.multiplier_update(shifted, lam, gamma, block.cone)
+                left = F.shift_estimate(shifted, lam, gamma, block.cone)  # what the shifted constraint still misses
                 return ChunkResult(rows.index, new, RowStats.of(violation, s + left), gap=_row_max_abs(left))
             if level == self._stage:
                 estimate = violation.to(block.dtype, copy=True)  # as the table keeps it (never the user's tensor)
