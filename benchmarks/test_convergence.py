@@ -2,7 +2,8 @@
 
 Every reference case and seeded random 3-level QPs, for the paper's schedule and each schedule family lexalm
 ships, with (near) exact inner solves (LBFGS, float64), budget 1000; and :class:`lexalm.StagedALM` (penalty
-1e3, Newton inner solves, budget 100), also on six random problems whose infeasible level touches a curved one.
+1e3, Newton inner solves, budget 100), also on six random problems whose infeasible level touches a curved one and
+on twenty differential-IK stacks of a 7-joint arm (``problems.ik_case``).
 The iteration counts go to the benchmark's ``extra_info`` (``benchmarks/run.py`` prints them); a run that does
 not get there within the budget says so. With ``--benchmark-disable`` (the CI smoke run) the budget is 5 outer
 iterations.
@@ -15,7 +16,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from problems import CASES, random_case, reached, run_alm, run_staged, soc_ball_case, touching_case
+from problems import CASES, ik_case, random_case, reached, run_alm, run_staged, soc_ball_case, touching_case
 
 from lexalm import schedules as S
 
@@ -46,12 +47,13 @@ PROBLEMS = {c.name: c for c in [*CASES, soc_ball_case()]}
 RUNS = [(name, label) for name, case in PROBLEMS.items() for label in families(case.num_levels)]
 RUNS += [(f"qp3-{seed}", label) for seed in range(3) for label in families(3)]
 TOUCHING = {c.name: c for c in (touching_case(seed, soc) for seed in range(3) for soc in (False, True))}
-RUNS += [(name, STAGED) for name in [*PROBLEMS, "qp3-0", "qp3-1", "qp3-2", *TOUCHING]]
+IK = {c.name: c for c in (ik_case(seed) for seed in range(20))}
+RUNS += [(name, STAGED) for name in [*PROBLEMS, "qp3-0", "qp3-1", "qp3-2", *TOUCHING, *IK]]
 
 
 @pytest.mark.parametrize("problem, schedule", RUNS, ids=[f"{p}:{s.split()[0]}" for p, s in RUNS])
 def test_convergence(benchmark, problem, schedule):
-    case = {**PROBLEMS, **TOUCHING}.get(problem) or random_case(int(problem.split("-")[1]), 3)
+    case = {**PROBLEMS, **TOUCHING, **IK}.get(problem) or random_case(int(problem.split("-")[1]), 3)
     budget = 5 if benchmark.disabled else STAGED_BUDGET if schedule == STAGED else BUDGET
     answer = torch.tensor(case.answer, dtype=torch.float64)
     errs: list[float] = []

@@ -15,12 +15,13 @@ are written only by :meth:`HierarchicalALM._commit` (an outer update) and
 (:class:`~lexalm.state.OuterState`) is replaced whole by the same two.
 :class:`~lexalm.update.OuterUpdate` only stages chunks.
 
-A variant (:class:`~lexalm.StagedALM`) changes the algorithm through three hooks,
+A variant (:class:`~lexalm.StagedALM`) changes the algorithm through four hooks,
 in this order of events: :meth:`~HierarchicalALM._term` (a block's part of the
 Lagrangian), :meth:`~HierarchicalALM._evaluate` (a chunk's new multipliers and
 figures, as a :class:`~lexalm.update.ChunkResult`; pure), and
 :meth:`~HierarchicalALM._advance` (called once an outer update is committed and
-``i`` has advanced, with what was committed; it writes the variant's own state).
+``i`` has advanced, with what was committed; it writes the variant's own state);
+:meth:`~HierarchicalALM._in_force` gives the penalties in use from the schedules'.
 """
 
 from __future__ import annotations
@@ -165,7 +166,7 @@ class HierarchicalALM(Optimizer):
         settled = self._settled({n: t.shape for n, t in self._tables.items()})
         self._settle(settled)
         self._penalties = Penalties(self._blocks, self._device)
-        self._penalties.set(self._penalties_at(0))
+        self._penalties.set(self._in_force(self._penalties_at(0)))
         self._state = OuterState()
         if multipliers:
             self._set_initial(multipliers)
@@ -312,7 +313,7 @@ class HierarchicalALM(Optimizer):
             settled = self._settled({n: t.shape for n, t in self._tables.items()})
             _warn(settled)  # before the writes: an error changes nothing
             self._settle(settled)
-            self._penalties.set(self._penalties_at(self.outer_iteration))
+            self._penalties.set(self._in_force(self._penalties_at(self.outer_iteration)))
         for name, rows in parsed.items():
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
                 rows = rows.with_values(self._sync.mean(rows.values))
@@ -506,7 +507,7 @@ class HierarchicalALM(Optimizer):
         for n, checked in tables.items():
             self._tables[n].load(checked)
         self._state = OuterState(i, figures, history, tuple(verdicts))
-        self._penalties.set(penalties)
+        self._penalties.set(self._in_force(penalties))
 
     # ------------------------------------------------------------------ the variant's hooks
     def _objective_term(self, objective: Tensor) -> Tensor:
@@ -578,7 +579,7 @@ class HierarchicalALM(Optimizer):
                 for chunk in chunks:
                     table.write(chunk.index, chunk.multipliers)
         self._state = state
-        self._penalties.set(penalties)
+        self._penalties.set(self._in_force(penalties))
         self._advance(results)
 
     def _next_state(self, figures: Mapping[str, RowStats], shapes: Mapping[str, tuple[int, ...]]) -> OuterState:
@@ -666,6 +667,11 @@ class HierarchicalALM(Optimizer):
                 f"{float(rows.values.abs().max()):g}); nothing was written"
             )
         return result
+
+    def _in_force(self, penalties: dict[str, float]) -> dict[str, float]:
+        """The penalties the Lagrangian and the multiplier update use, from the schedules' (the checkpoint records
+        those): the same here; a variant's hook (:class:`~lexalm.StagedALM` raises a slow stage's)."""
+        return penalties
 
     def _penalties_at(self, i: int, schedules: Mapping[str, Schedule] | None = None) -> dict[str, float]:
         """Every block's penalty at outer iteration ``i``, checked (also against the table's dtype)."""

@@ -39,8 +39,15 @@ the level's multipliers start at :math:`-w\hat s`, and the multipliers of the le
 which then cancel in the gradient (a *null combination* :math:`\nu`), become a *pin*: at each
 later update with a stationary inner solve whose parameters moved by more than ``tol``,
 :math:`T\nu` is added with :math:`T = 1, 2, 4, \dots` while its round-off stays below
-:data:`PIN_ROUNDOFF` of ``grad_tol``. It changes no gradient on linear levels and pins the
-directions in which curved ones part (see the theory page).
+:data:`PIN_ROUNDOFF` of ``grad_tol``; where the parameters moved more after each of :data:`RISES`
+growths in a row, the pin pushes instead of holding: those growths are taken back and it grows
+no more. It pins the directions in which curved levels part (see the theory page).
+
+A stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular
+value of the active constraints above. After a stationary inner solve whose shifted constraints
+above still miss by more than ``tol`` and by more than :data:`PROGRESS` of what they missed at the
+stage's last such update, the stage's penalty goes up by 10 (to at most ``max_penalty``); the next
+stage starts again at ``penalty``.
 
 With ``objective_weight`` :math:`\omega = 0` (the default) a stage's shift is exact; a
 positive :math:`\omega` keeps the objective in play during the stages (useful when the
@@ -76,6 +83,9 @@ from .update import ChunkResult
 __all__ = ["STALL_WARNING", "Calm", "Capped", "StagedALM", "calm_window"]
 
 PIN_ROUNDOFF = 1e-2  # the pin grows while its round-off in the gradient stays below this part of grad_tol
+PROGRESS = 0.5  # a stationary update whose constraints above miss more than this part of the last raises the penalty
+MAX_BOOST = 1e3  # the default max_penalty, as a factor on ``penalty``
+RISES = 3  # growths in a row after which the parameters moved more: the pin pushes, its last growths are taken back
 STALL_WARNING = 50  # a stage without max_stage_iterations warns once after this many outer iterations
 
 
@@ -105,7 +115,7 @@ class StagedALM(HierarchicalALM):
             constant ``penalty`` serves every shifted constraint).
         penalty: :math:`\gamma`, the ALM penalty of the shifted constraints.
         distance_weight: :math:`w`, the weight of the current stage's squared distance.
-            The ALM's linear rate on a stage is about :math:`w/(w+\gamma)`.
+            The ALM's linear rate on a stage is about :math:`w/(w+\gamma\sigma^2)` (see ``max_penalty``).
         objective_weight: :math:`\omega`, the objective's weight during stages
             ``0..N-1`` (1 in the last stage).
         tol: A stage ends on evidence that its shift has settled: every row of its
@@ -136,6 +146,12 @@ class StagedALM(HierarchicalALM):
             outer iterations without a cap warns. A level whose stage ended on
             its cap reads "not settled" in the report; :attr:`capped` gives the estimate's last change and the
             gradient's ratio to its largest, which say how far from settled it was.
+        max_penalty: The most a slow stage raises its penalty to (default ``1000 * penalty``; ``penalty``: never
+            raised). After a stationary inner solve whose shifted constraints above still miss by more than ``tol``
+            and by more than half of what they missed at the stage's last stationary update, the stage's penalty
+            goes up by 10: a stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest
+            singular value of the active constraints above, not :math:`w/(w+\gamma)`. Each stage starts again at
+            ``penalty``; inexact inner solves (never stationary) never raise it.
         **kwargs: As for :class:`~lexalm.HierarchicalALM` (``device``,
             ``multipliers``, ``feasibility_tol``, ``check_values``).
 
@@ -178,6 +194,7 @@ class StagedALM(HierarchicalALM):
         window: int = 5,
         rtol: float = 1e-2,
         max_stage_iterations: int | Sequence[int] | None = None,
+        max_penalty: float | None = None,
         **kwargs: Any,
     ) -> None:
         blocks = tuple(blocks)
@@ -188,6 +205,13 @@ class StagedALM(HierarchicalALM):
                     "leave the block's penalty unset"
                 )
         constant = Constant(positive_finite(penalty, "penalty"))
+        self.stage_penalty = constant.value
+        self.max_penalty = (
+            MAX_BOOST * constant.value if max_penalty is None else positive_finite(max_penalty, "max_penalty")
+        )
+        if self.max_penalty < self.stage_penalty:
+            raise ValueError(f"max_penalty must be at least penalty ({penalty:g}), got {max_penalty!r}")
+        self._boost = 1.0  # the current stage's penalty over ``penalty``
         self.distance_weight = positive_finite(distance_weight, "distance_weight")
         self.objective_weight = finite_real(objective_weight, "objective_weight")
         if self.objective_weight < 0:
@@ -331,6 +355,8 @@ class StagedALM(HierarchicalALM):
         empty = all(shape[0] == 0 for shape in shapes.values())  # nothing to find: the stage is over
         stationary = self._progress.stationary(self._gradient(), self.grad_tol)
         self._grow_pin(stationary)
+        if stationary and given and not empty:
+            self._raise_penalty(missing)
         evidence = empty or (given and self._progress.confirmed_all() and missing <= self.tol and stationary)
         calm = None
         if not empty and given and self._progress.full:  # a window holds updates that gave every row
@@ -366,37 +392,76 @@ class StagedALM(HierarchicalALM):
             self._stage += 1
             self._stage_ends.append(self.outer_iteration)
             self._progress = _Progress(warned=self._progress.warned & {"gradients"})
+            self._set_boost(1.0)
+
+    def _raise_penalty(self, missing: float) -> None:
+        r"""After a stationary inner solve: where the shifted constraints above still miss by more than ``tol`` and
+        by more than :data:`PROGRESS` of what they missed at the stage's last such update, the stage's penalty is
+        multiplied by 10, up to ``max_penalty`` (and what every block's dtype holds): the ALM's rate on a stage is
+        about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular value of the active constraints
+        above, so a slow stage needs a larger :math:`\gamma`."""
+        before, self._progress.missing = self._progress.missing, missing
+        boost = min(10 * self._boost, self.max_penalty / self.stage_penalty)
+        if missing <= self.tol or missing <= PROGRESS * before or boost <= self._boost:
+            return
+        if all(self.stage_penalty * boost <= torch.finfo(b.dtype).max for b in self._blocks.values()):
+            self._set_boost(boost)
+
+    def _set_boost(self, boost: float) -> None:
+        if boost != self._boost:
+            self._boost = boost
+            self._penalties.set(self._in_force(self._penalties_at(self.outer_iteration)))
+
+    def _in_force(self, penalties: dict[str, float]) -> dict[str, float]:
+        return penalties if self._boost == 1.0 else {n: self._boost * v for n, v in penalties.items()}
 
     def _pin_stage(self, level: Sequence[str]) -> None:
         r"""At the end of an exactly solved stage: the level's multipliers start at its distance gradient
-        :math:`-w\hat s`, and the multipliers of the levels down to it, a null combination there, become the pin."""
+        :math:`-w\hat s`, and the multipliers of the levels down to it, a null combination there, become the pin
+        (only without the objective in the stage: with it, they cancel the objective's gradient, not each other)."""
         for name in level:
             self._tables[name].allocate(self._tables[name].shape or self._shifts[name].shape)  # type: ignore[arg-type]
             self._tables[name].write(None, -self.distance_weight * self._shifts[name].values)  # type: ignore[operator]
+        if self.objective_weight != 0:
+            return
         combination = {n: t.values.clone() for n, t in self._tables.items()
                        if self._level_of[n] <= self._stage and t.values is not None and t.values.numel()}  # fmt: skip
         self._pin = _Pin(combination, 1.0, self._parameters())
 
     def _grow_pin(self, stationary: bool) -> None:
         """Add the pin at its scale and double the scale, where the inner solve was stationary, the parameters moved
-        by more than ``tol`` since the last update and the doubled pin's round-off in the gradient (its largest
-        entry times the dtype's eps) stays below :data:`PIN_ROUNDOFF` of ``grad_tol``."""
+        by more than ``tol`` since the last update, and the doubled pin's round-off in the gradient (its largest
+        entry times the dtype's eps) stays below :data:`PIN_ROUNDOFF` of ``grad_tol``. Where the parameters moved
+        more after each of :data:`RISES` growths in a row than before it, the pin pushes the iterate instead of
+        holding it (the combination is null only up to the stage's last gradient: on linear levels, whose pin adds
+        no curvature, that part grows with the scale): those growths are taken back and the pin grows no more."""
         pin = self._pin
         if pin is None:
             return
         now, before = self._parameters(), pin.params
-        pin.params = now
-        if not stationary or before is None or not pin.combination or [a.shape for a in now] != [
+        pin.params, grown, pin.moved = now, pin.moved, None  # (a growth is judged at the next update only)
+        if pin.frozen or not stationary or before is None or not pin.combination or [a.shape for a in now] != [
                 b.shape for b in before]:  # fmt: skip
+            pin.rises = 0
             return  # (parameters added or reshaped since the last update: their movement is not known)
         moved = max((float((a - b).abs().max()) for a, b in zip(now, before, strict=True) if a.numel()), default=0.0)
+        pin.rises = pin.rises + 1 if grown is not None and moved > grown else 0
+        if pin.rises >= RISES:
+            taken = pin.scale * (1 - 0.5**RISES)  # the last RISES growths: scale/2 + scale/4 + ...
+            pin.scale, pin.frozen = pin.scale * 0.5**RISES, True
+            self._add_pin(-taken)
+            return
         size = max(float(v.abs().max()) * torch.finfo(v.dtype).eps for v in pin.combination.values())
         if moved <= self.tol or 2 * pin.scale * size > PIN_ROUNDOFF * self.grad_tol:
             return
-        for name, v in pin.combination.items():
+        self._add_pin(pin.scale)
+        pin.scale, pin.moved = 2 * pin.scale, moved
+
+    def _add_pin(self, scale: float) -> None:
+        """Add ``scale`` times the pin's combination to the multipliers."""
+        for name, v in self._pin.combination.items():  # type: ignore[union-attr]
             table = self._tables[name]
-            table.write(None, table.values + pin.scale * v.reshape(table.values.shape))  # type: ignore[union-attr]
-        pin.scale *= 2
+            table.write(None, table.values + scale * v.reshape(table.values.shape))  # type: ignore[union-attr]
 
     def _parameters(self) -> list[Tensor]:
         return [p.detach().clone() for g in self.optimizer.param_groups for p in g["params"]]
@@ -455,14 +520,17 @@ class StagedALM(HierarchicalALM):
             "estimates": {n: t.dump() for n, t in self._estimates.items()},
             "evidence": {"grad": self._progress.grad, "grad_max": self._progress.grad_max,
                          "last_change": self._progress.last_change, "warned": sorted(self._progress.warned),
+                         "missing": self._progress.missing,
                          "seen": {n: m.clone() for n, m in self._progress.seen.items()},
                          "confirmed": {n: m.clone() for n, m in self._progress.confirmed.items()}},
             "capped": {str(k): list(v) for k, v in self._capped.items()},
             "calm": {str(k): v for k, v in self._calm.items()},
             "window": [{n: t.clone() for n, t in snap.items()} for snap in self._progress.window],
+            "boost": self._boost,
             "pin": None if self._pin is None else {
                 "combination": {n: t.clone() for n, t in self._pin.combination.items()}, "scale": self._pin.scale,
-                "params": None if self._pin.params is None else [t.clone() for t in self._pin.params]},
+                "params": None if self._pin.params is None else [t.clone() for t in self._pin.params],
+                "moved": self._pin.moved, "frozen": self._pin.frozen, "rises": self._pin.rises},
         }  # fmt: skip
         return state
 
@@ -495,12 +563,18 @@ class StagedALM(HierarchicalALM):
             checked[key] = {n: tables[n].check(v) for n, v in saved.items()}
         progress, capped, calm = self._checked_evidence(state_dict, stage)
         pin = self._checked_pin(state_dict, stages.get("pin"), stage)
+        boost = stages.get("boost", 1.0)  # (absent in older state dicts: none raised)
+        top = self.max_penalty / self.stage_penalty
+        if isinstance(boost, bool) or not isinstance(boost, (int, float)) or not 1 <= boost <= top:
+            raise ValueError(f"state dict stage penalty boost must be a number in [1, {top:g}] (max_penalty over "
+                             f"penalty), got {boost!r}")  # fmt: skip
         super()._load(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
                 tables[n].load(value)
         self._stage, self._stage_ends = stage, list(ends)
         self._progress, self._capped, self._calm, self._pin = progress, capped, calm, pin
+        self._set_boost(float(boost))
 
     def _checked_pin(self, state_dict: Mapping[str, Any], saved: object, stage: int) -> _Pin | None:
         """The pin from a state dict (absent in older ones: none): tables shaped as the multipliers of blocks of
@@ -510,6 +584,9 @@ class StagedALM(HierarchicalALM):
         try:
             combination, scale = dict(saved["combination"]), float(saved["scale"])  # type: ignore[index]
             params = saved.get("params")  # type: ignore[union-attr]
+            moved, rises = saved.get("moved"), int(saved.get("rises", 0))  # type: ignore[union-attr]
+            moved = None if moved is None else float(moved)
+            frozen = saved.get("frozen", False)  # type: ignore[union-attr]
         except (TypeError, ValueError, KeyError, AttributeError) as err:
             raise ValueError(f"state dict stage pin is malformed ({err!r})") from None
         mine = [p for g in self.optimizer.param_groups for p in g["params"]]
@@ -522,6 +599,9 @@ class StagedALM(HierarchicalALM):
                              "parameters")  # fmt: skip
         if not (math.isfinite(scale) and scale >= 1):
             raise ValueError(f"state dict stage pin scale must be finite and >= 1, got {scale!r}")
+        if not ((moved is None or moved >= 0) and rises >= 0 and isinstance(frozen, bool)):
+            raise ValueError(f"state dict stage pin has moved {moved!r}, rises {rises!r}, frozen {frozen!r}: want "
+                             "None or a number >= 0, an int >= 0 and a bool")  # fmt: skip
         multipliers, out = state_dict.get("multipliers"), {}
         for n, t in combination.items():
             lam = multipliers.get(n) if isinstance(multipliers, Mapping) else None
@@ -532,7 +612,7 @@ class StagedALM(HierarchicalALM):
                                  f"of a block whose stage has ended (before stage {stage})")  # fmt: skip
             out[n] = t.to(self._device, self._blocks[n].dtype).clone()
         kept = None if params is None else [t.detach().to(p.device, p.dtype).clone() for t, p in zip(params, mine)]
-        return _Pin(out, scale, kept)
+        return _Pin(out, scale, kept, moved, frozen, rises)
 
     def _checked_evidence(
         self, state_dict: Mapping[str, Any], stage: int
@@ -547,6 +627,7 @@ class StagedALM(HierarchicalALM):
             masks = {key: {str(n): m for n, m in dict(ev.get(key, {})).items()} for key in ("seen", "confirmed")}
             grad, grad_max = ev.get("grad"), float(ev.get("grad_max", 0.0))
             last_change, warned = float(ev.get("last_change", math.inf)), {str(w) for w in ev.get("warned", [])}
+            missing = float(ev.get("missing", math.inf))
             caps = {int(k): Capped(float(v[0]), float(v[1])) for k, v in dict(capped).items()}
         except (TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"state dict stage evidence is malformed ({err})") from None
@@ -574,7 +655,7 @@ class StagedALM(HierarchicalALM):
         progress = _Progress(seen, confirmed, None if grad is None else float(grad), grad_max, last_change, warned,
                              window=[{n: t.to(self._device, self._blocks[n].dtype).reshape(
                                  table_shape(self._blocks[n], tuple(lams[n].shape))).clone()
-                                 for n, t in snap.items()} for snap in window])  # fmt: skip
+                                 for n, t in snap.items()} for snap in window], missing=missing)  # fmt: skip
         return progress, caps, calm
 
 
@@ -592,6 +673,7 @@ class _Progress:
     step_grad: Tensor | None = None  # the squared gradient norm at the last step since the update (not saved)
     full: bool = False  # whether the last update gave every row of the level (not saved: set by every update)
     window: list[dict[str, Tensor]] = field(default_factory=list)  # the level's estimates at its last updates
+    missing: float = math.inf  # what the shifted constraints above missed at the stage's last stationary update
 
     def given_before(self, name: str, index: Tensor | None, rows: int, device: torch.device) -> Tensor:
         """Which of the rows (``index``; ``None``: all ``rows``) an earlier update of the stage gave."""
@@ -654,6 +736,9 @@ class _Pin:
     combination: dict[str, Tensor]
     scale: float = 1.0
     params: list[Tensor] | None = None
+    moved: float | None = None  # how far the parameters had moved when it grew at the last update (None: it did not)
+    frozen: bool = False  # whether growths were taken back: it grows no more
+    rises: int = 0  # how many growths in a row the parameters moved more after than before
 
 
 class Calm(NamedTuple):

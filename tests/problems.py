@@ -433,3 +433,49 @@ def touching_case(seed: int, soc: bool = False, n: int = 4, k: int = 2) -> Case:
     top = Block(0, cones.SecondOrder() if soc else NP, ball, (k + 1,) if soc else (1,))
     low = Block(1, NP, lin((V @ M).tolist(), h.tolist()), (2,))
     return Case(f"touch{'-soc' if soc else ''}-{seed}", c.tolist(), [top, low], x.tolist(), [0.0, violation])
+
+
+# a 7-joint arm (standard Denavit-Hartenberg a, d, alpha; the Franka Panda's lengths), for differential IK stacks
+ARM = [(0.0, 0.333, -math.pi / 2), (0.0, 0.0, math.pi / 2), (0.0825, 0.316, math.pi / 2), (-0.0825, 0.0, -math.pi / 2),
+       (0.0, 0.384, math.pi / 2), (0.088, 0.0, math.pi / 2), (0.0, 0.107, 0.0)]  # fmt: skip
+
+
+def arm_jacobian(q):
+    """The 6 x 7 geometric Jacobian (linear velocity of the flange, then angular) of :data:`ARM` at joints ``q``."""
+    import numpy as np
+
+    T, origins, axes = np.eye(4), [np.zeros(3)], [np.array([0.0, 0.0, 1.0])]
+    for (a, d, alpha), theta in zip(ARM, q, strict=True):
+        ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
+        T = T @ np.array(
+            [[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1]]
+        )
+        origins.append(T[:3, 3].copy())
+        axes.append(T[:3, 2].copy())
+    return np.vstack([np.stack([np.cross(z, origins[-1] - o) for z, o in zip(axes[:7], origins[:7])], axis=1),
+                      np.stack(axes[:7], axis=1)])  # fmt: skip
+
+
+def ik_case(seed: int) -> Case:
+    """A seeded differential-IK stack of :data:`ARM`: joint limits | a 6-D flange velocity task | a posture task.
+
+    Joints ``q`` uniform in [-2, 2]; the step ``dq`` within ``|dq| <= 0.5`` and ``|q + dq| <= 2.5`` (14 rows,
+    priority 0); the task ``J dq = v`` (``v`` Gaussian, scaled by 0.02-0.3: sometimes within reach of the limits,
+    sometimes not) at priority 1; the posture ``dq = (q0 - q)/2`` (7 rows, ``q0`` uniform in [-1, 1]: infeasible
+    under the task) at priority 2; objective ``0.5||dq||^2``. Exact answer: :func:`exact.lexicographic`.
+    """
+    import numpy as np
+    from exact import QPLevel, lexicographic
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-2, 2, 7)
+    J = arm_jacobian(q)
+    hi, lo = np.minimum(0.5, 2.5 - q), np.maximum(-0.5, -2.5 - q)
+    v = rng.normal(size=6) * rng.uniform(0.02, 0.3)
+    posture = 0.5 * (rng.uniform(-1, 1, 7) - q)
+    G, h, none = np.vstack([np.eye(7), -np.eye(7)]), np.concatenate([hi, -lo]), (np.zeros((0, 7)), np.zeros(0))
+    levels = [QPLevel(*none, G, h), QPLevel(J, v, *none), QPLevel(np.eye(7), posture, *none)]
+    x, violation = lexicographic(np.zeros(7), levels)
+    blocks = [Block(0, NP, lin(G.tolist(), h.tolist()), (14,)), Block(1, Z, lin(J.tolist(), v.tolist()), (6,)),
+              Block(2, Z, lin(np.eye(7).tolist(), posture.tolist()), (7,))]  # fmt: skip
+    return Case(f"ik-{seed}", [0.0] * 7, blocks, x.tolist(), violation)

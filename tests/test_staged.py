@@ -12,7 +12,18 @@ import warnings
 
 import pytest
 import torch
-from problems import CASE, CASES, Block, Case, objective, reached, run_staged, soc_ball_case, touching_case
+from problems import (
+    CASE,
+    CASES,
+    Block,
+    Case,
+    ik_case,
+    objective,
+    reached,
+    run_staged,
+    soc_ball_case,
+    touching_case,
+)
 
 from lexalm import ConstraintBlock, StagedALM, cones
 
@@ -191,6 +202,69 @@ def test_a_parameter_group_added_in_the_last_stage_does_not_break_the_pin():
     assert scale() == 2 * before
 
 
+@pytest.mark.parametrize("seed", [1, 3, 4, 6, 8, 16, 17])
+def test_differential_ik_stacks_reach_1e_6_within_30_and_stay(seed):
+    """Joint limits | a 6-D task | a posture for a 7-joint arm (``problems.ik_case``; exact answers by cvxpy, level by
+    level), 45 outer iterations. A stage's ALM contracts by about w/(w + gamma sigma^2), sigma the smallest singular
+    value of the active constraints above: with penalty 1e3 and a pin that cannot push (below), the posture stage
+    of seeds 3-8 and 14-17 was still 1e-3 to 0.3 away after 30 outer iterations; a stage now raises its penalty
+    where it is slow. On the main branch before, the pin's unbounded growth reached these within 30, and blew up
+    seed 1 (error 1e-7 at outer iteration 31, 1.6e-3 at 45, 1.8 at 60). Measured on seeds 0-19 now: 13-21 outer
+    iterations, except seed 11, which stalls (see benchmarks/README.md)."""
+    case = ik_case(seed)
+    alm, xs = run_staged(case, 45)
+    errs = errors(case, xs)
+    first = reached(errs, 1e-6)
+    assert first is not None and first <= 30, f"error {errs[-1]:.2e} after 45, stage {alm.stage}"
+    assert max(errs[first - 1 :]) <= 1e-6
+    assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=1e-7)
+
+
+def test_a_pin_that_pushes_the_iterate_is_taken_back():
+    """IK seed 1 (the task feasible) at penalty 1e3 throughout (``max_penalty=1e3``, as on the main branch before):
+    its pin grows while the error falls, then pushes (before: the error doubled with each growth, 1e-7 at outer
+    iteration 31, 1.8 at 60, and the posture stage never ended); after three growths in a row that the parameters
+    moved more after (measured: 32-34), the last three are taken back and the pin grows no more: the error falls
+    again (3e-9 at 47) and the stage ends."""
+    from problems import iterate, newton_solve
+
+    case = ik_case(1)
+    alm, xs = run_staged(case, 44, max_penalty=1e3)
+    pin = alm.state_dict()["stages"]["pin"]
+    assert alm.stage == 2 and pin is not None and pin["frozen"]
+    errs = errors(case, xs)
+    assert max(errs[40:]) <= 1e-6 and errs[-1] <= 1e-7, f"{errs[40:]}"
+    x = alm.optimizer.param_groups[0]["params"][0]
+    errs = errors(case, iterate(alm, case, x, 36, newton_solve))
+    assert alm.stage == 3 and max(errs[-10:]) <= 1e-8
+
+
+def test_a_slow_stage_raises_its_penalty_and_the_next_stage_starts_again_from_it():
+    """IK seed 4: the posture stage's shifted constraints above miss by more than half of what they missed at the
+    last update, so its penalty goes up by 10 per update (at most 1000x); the last stage starts again at 1e3. The
+    raised penalty travels with the state dict, and a bad one is refused before anything is written."""
+    from problems import iterate, newton_solve
+
+    case = ik_case(4)
+    alm, xs = run_staged(case, 8)
+    assert alm.stage == 2 and alm.penalty("b0") > 1e3
+    state = alm.state_dict()
+    assert state["stages"]["boost"] == alm.penalty("b0") / 1e3
+    x = xs[-1].clone().requires_grad_(True)
+    other = StagedALM(torch.optim.SGD([x], lr=0.0), [ConstraintBlock(b.name, b.cone, priority=b.priority,
+                      shape=b.shape, reduction="sum", dtype=F64) for b in alm.blocks])  # fmt: skip
+    bad = {**state, "stages": {**state["stages"], "boost": 1e4}}  # above max_penalty / penalty
+    with pytest.raises(ValueError, match="penalty boost"):
+        other.load_state_dict(bad)
+    assert other.outer_iteration == 0 and other.penalty("b0") == 1e3
+    other.load_state_dict(state)
+    assert other.penalty("b0") == alm.penalty("b0")
+    y = alm.optimizer.param_groups[0]["params"][0]
+    ahead, resumed = iterate(alm, case, y, 20, newton_solve), iterate(other, case, x, 20, newton_solve)
+    assert [t.tolist() for t in resumed] == [t.tolist() for t in ahead]
+    assert alm.stage == 3 and all(alm.penalty(b.name) == 1e3 for b in alm.blocks)
+
+
 def test_max_stage_iterations_forces_the_stages():
     case = CASE["7"]
     alm, _ = run_staged(case, 7, max_stage_iterations=2, tol=1e-300)
@@ -244,6 +318,10 @@ def test_bad_arguments_name_what_is_wrong():
         StagedALM(opt, blocks, window=2)
     with pytest.raises(ValueError, match="rtol must be positive"):
         StagedALM(opt, blocks, rtol=0.0)
+    with pytest.raises(ValueError, match=r"max_penalty must be at least penalty \(1000\)"):
+        StagedALM(opt, blocks, max_penalty=10.0)
+    with pytest.raises(ValueError, match="max_penalty must be finite"):
+        StagedALM(opt, blocks, max_penalty=math.nan)
 
 
 def test_checkpoint_mid_stage_resumes_exactly():
@@ -372,6 +450,7 @@ def test_inexact_inner_solves_never_present_a_wrong_shift_as_settled(optimizer, 
     assert str(rep).startswith("StagedALM report")
     right = alm.stage == 2 and float((alm.shift("b1") - torch.tensor([2.0, 0.0], dtype=F64)).abs().max()) <= 1e-2
     assert right or rep.levels[1].status == "not settled", (alm.stage, alm.stage_ends, alm.shift("b1"), str(rep))
+    assert all(alm.penalty(b.name) == 1e3 for b in alm.blocks)  # a stage's penalty is raised only on exact solves
 
 
 def test_an_update_with_no_rows_of_the_stage_is_no_evidence():
