@@ -77,7 +77,7 @@ from typing import Literal
 
 import torch
 
-__all__ = ["VERDICTS", "Limit", "Point", "Status", "decide", "keep", "limit", "stands"]
+__all__ = ["VERDICTS", "Limit", "Point", "Status", "decide", "keep", "limit", "limits", "stands"]
 
 Status = Literal["feasible", "infeasible", "not settled", "unknown"]
 VERDICTS = ("feasible", "infeasible")  # the rule's verdicts (one stands while the window's medians agree: stands)
@@ -139,9 +139,14 @@ def limit(rates: Sequence[Sequence[float]], y: Sequence[float]) -> Limit:
         >>> round(lim.value, 9), round(lim.error, 9)
         (1.0, 0.0)
     """
-    n = len(y)
+    return limits(rates, [y])[0]
+
+
+def limits(rates: Sequence[Sequence[float]], ys: Sequence[Sequence[float]]) -> list[Limit]:
+    """:func:`limit` of each of ``ys`` over the same ``rates``: the columns are chosen once, from the rates."""
+    n = len(ys[0])
     if n < MIN_POINTS:
-        return Limit(max(y[-1], 0.0) if n else math.nan, math.inf)
+        return [Limit(max(y[-1], 0.0) if n else math.nan, math.inf) for y in ys]
     x = torch.tensor([list(r) for r in rates], dtype=torch.float64)
     u = x / x.abs().amax(dim=0).clamp_min(1e-300)  # well-scaled columns in [-1, 1]
     candidates = [*u.T]
@@ -153,21 +158,23 @@ def limit(rates: Sequence[Sequence[float]], y: Sequence[float]) -> Limit:
         if float((c - q @ (q.T @ c)).norm()) > DISTINCT * float(c.norm()):
             columns.append(c)
     if len(columns) == 1:
-        return Limit(max(y[-1], 0.0), max(abs(yi - y[-1]) for yi in y))
+        return [Limit(max(y[-1], 0.0), max(abs(yi - y[-1]) for yi in y)) for y in ys]
     A = torch.stack(columns, dim=1)
-    yt = torch.tensor(list(y), dtype=torch.float64)
-    value, se = _fit(A, yt)
-    floor = 1e-12 * max(abs(v) for v in y)  # rounding: exact fits stay exact
-    return Limit(max(value, 0.0), SPREAD * se + floor)
+    out = []
+    for y, (value, se) in zip(ys, _fit(A, torch.tensor([list(y) for y in ys], dtype=torch.float64).T), strict=True):
+        floor = 1e-12 * max(abs(v) for v in y)  # rounding: exact fits stay exact
+        out.append(Limit(max(value, 0.0), SPREAD * se + floor))
+    return out
 
 
-def _fit(A: torch.Tensor, y: torch.Tensor) -> tuple[float, float]:
-    """Least squares on full-rank ``A``: the intercept and its standard error."""
+def _fit(A: torch.Tensor, Y: torch.Tensor) -> list[tuple[float, float]]:
+    """Least squares on full-rank ``A`` for each column of ``Y``: the intercept and its standard error."""
     inverse = torch.linalg.inv(A.T @ A)
-    coef = inverse @ (A.T @ y)
+    coef = inverse @ (A.T @ Y)
     dof = A.shape[0] - A.shape[1]
-    sigma2 = float((y - A @ coef).square().sum()) / dof if dof > 0 else math.inf
-    return float(coef[0]), math.sqrt(max(sigma2 * float(inverse[0, 0]), 0.0))
+    sq = (Y - A @ coef).square().sum(dim=0).tolist()
+    return [(c, math.sqrt(max((r / dof if dof > 0 else math.inf) * float(inverse[0, 0]), 0.0)))
+            for c, r in zip(coef[0].tolist(), sq, strict=True)]  # fmt: skip
 
 
 def window(points: Sequence[Point]) -> Sequence[Point]:
@@ -294,4 +301,5 @@ def _reached(fit: Limit, y: Sequence[float]) -> bool:
 
 def _limits(points: Sequence[Point], first_rate: bool = False) -> tuple[Limit, Limit]:
     x = [p.rates[:1] if first_rate else p.rates for p in points]
-    return limit(x, [p.shift for p in points]), limit(x, [p.violation for p in points])
+    shift, violation = limits(x, [[p.shift for p in points], [p.violation for p in points]])
+    return shift, violation

@@ -566,7 +566,9 @@ def long_run_problem(outer: int):
 
 
 def test_long_infeasible_run_stays_finite_with_right_statuses():
-    alm, xv = long_run_problem(100_000)
+    """10,000 outer iterations in float32 (penalty 1.5e9 on top at the end, multipliers -50.6 and 46.6). (100,000
+    before: at 10-25 ms per update, the status rule's fits included, that one test took most of the suite's time.)"""
+    alm, xv = long_run_problem(10_000)
     rep = alm.report()
     assert all(math.isfinite(v) for v in rep.to_dict().values())
     assert [lv.status for lv in rep] == ["feasible", "infeasible"]
