@@ -206,11 +206,12 @@ def test_a_parameter_group_added_in_the_last_stage_does_not_break_the_pin():
 def test_differential_ik_stacks_reach_1e_6_within_30_and_stay(seed):
     """Joint limits | a 6-D task | a posture for a 7-joint arm (``problems.ik_case``; exact answers by cvxpy, level by
     level), 45 outer iterations. A stage's ALM contracts by about w/(w + gamma sigma^2), sigma the smallest singular
-    value of the active constraints above: with penalty 1e3 and a pin that cannot push (below), the posture stage
-    of seeds 3-8 and 14-17 was still 1e-3 to 0.3 away after 30 outer iterations; a stage now raises its penalty
-    where it is slow. On the main branch before, the pin's unbounded growth reached these within 30, and blew up
-    seed 1 (error 1e-7 at outer iteration 31, 1.6e-3 at 45, 1.8 at 60). Measured on seeds 0-19 now: 13-21 outer
-    iterations, except seed 11, which stalls (see benchmarks/README.md)."""
+    value of the active constraints above: with the penalty held at 1e3 (``max_penalty=1e3``) and a pin that
+    cannot push (below), the posture stage of seeds 4, 6, 8, 14, 16 and 17 was still 1e-2 to 0.4 away after 30
+    outer iterations; a stage now raises its penalty where it is slow. On the main branch before, the pin's
+    unbounded growth reached these within 30, and blew up seed 1 (error 1e-7 at outer iteration 31, 2.3e-3 at 44,
+    1.8 at 60). Measured on seeds 0-19 now: 13-21 outer iterations, except seed 11, which stalls (see
+    benchmarks/README.md)."""
     case = ik_case(seed)
     alm, xs = run_staged(case, 45)
     errs = errors(case, xs)
