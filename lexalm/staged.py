@@ -47,7 +47,7 @@ A stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smal
 value of the active constraints above. After a stationary inner solve whose shifted constraints
 above still miss by more than ``tol`` and by more than :data:`PROGRESS` of what they missed at the
 stage's last such update, the stage's penalty goes up by 10 (to at most ``max_penalty``); the next
-stage starts again at ``penalty``.
+stage starts again at ``penalty``. Any stationary solve can raise it (a full-batch SGD too).
 
 With ``objective_weight`` :math:`\omega = 0` (the default) a stage's shift is exact; a
 positive :math:`\omega` keeps the objective in play during the stages (useful when the
@@ -151,7 +151,10 @@ class StagedALM(HierarchicalALM):
             and by more than half of what they missed at the stage's last stationary update, the stage's penalty
             goes up by 10: a stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest
             singular value of the active constraints above, not :math:`w/(w+\gamma)`. Each stage starts again at
-            ``penalty``; inexact inner solves (never stationary) never raise it.
+            ``penalty``; a raise empties the calm window (estimates at two penalties are no window). The raise
+            follows the stationarity test (``grad_tol``), not the optimizer: a few steps of SGD or Adam never pass
+            it, but a full-batch SGD run to its gradient tolerance does, and a fixed step can then be too long for
+            the raised penalty (give ``max_penalty=penalty``); in float32 a ``grad_tol`` of 1e-6 is seldom met.
         **kwargs: As for :class:`~lexalm.HierarchicalALM` (``device``,
             ``multipliers``, ``feasibility_tol``, ``check_values``).
 
@@ -209,8 +212,9 @@ class StagedALM(HierarchicalALM):
         self.max_penalty = (
             MAX_BOOST * constant.value if max_penalty is None else positive_finite(max_penalty, "max_penalty")
         )
-        if self.max_penalty < self.stage_penalty:
-            raise ValueError(f"max_penalty must be at least penalty ({penalty:g}), got {max_penalty!r}")
+        if self.max_penalty < self.stage_penalty or not math.isfinite(self.max_penalty):
+            raise ValueError(f"max_penalty must be finite and at least penalty ({penalty:g}), got {max_penalty!r} "
+                             f"({self.max_penalty:g})")  # fmt: skip
         self._boost = 1.0  # the current stage's penalty over ``penalty``
         self.distance_weight = positive_finite(distance_weight, "distance_weight")
         self.objective_weight = finite_real(objective_weight, "objective_weight")
@@ -355,11 +359,12 @@ class StagedALM(HierarchicalALM):
         empty = all(shape[0] == 0 for shape in shapes.values())  # nothing to find: the stage is over
         stationary = self._progress.stationary(self._gradient(), self.grad_tol)
         self._grow_pin(stationary)
-        if stationary and given and not empty:
-            self._raise_penalty(missing)
+        raised = stationary and given and not empty and self._raise_penalty(missing)
         evidence = empty or (given and self._progress.confirmed_all() and missing <= self.tol and stationary)
         calm = None
-        if not empty and given and self._progress.full:  # a window holds updates that gave every row
+        if raised:  # estimates at another penalty do not make a window with the next ones
+            self._progress.window.clear()
+        elif not empty and given and self._progress.full:  # a window holds updates that gave every row
             self._progress.snap({n: self._estimates[n].values for n in level}, self.window)
             if not evidence and not stationary:
                 calm = calm_window(self._progress.window, self.window, self.tol, self.rtol, missing)
@@ -394,7 +399,7 @@ class StagedALM(HierarchicalALM):
             self._progress = _Progress(warned=self._progress.warned & {"gradients"})
             self._set_boost(1.0)
 
-    def _raise_penalty(self, missing: float) -> None:
+    def _raise_penalty(self, missing: float) -> bool:
         r"""After a stationary inner solve: where the shifted constraints above still miss by more than ``tol`` and
         by more than :data:`PROGRESS` of what they missed at the stage's last such update, the stage's penalty is
         multiplied by 10, up to ``max_penalty`` (and what every block's dtype holds): the ALM's rate on a stage is
@@ -403,9 +408,11 @@ class StagedALM(HierarchicalALM):
         before, self._progress.missing = self._progress.missing, missing
         boost = min(10 * self._boost, self.max_penalty / self.stage_penalty)
         if missing <= self.tol or missing <= PROGRESS * before or boost <= self._boost:
-            return
-        if all(self.stage_penalty * boost <= torch.finfo(b.dtype).max for b in self._blocks.values()):
-            self._set_boost(boost)
+            return False
+        if any(self.stage_penalty * boost > torch.finfo(b.dtype).max for b in self._blocks.values()):
+            return False
+        self._set_boost(boost)
+        return True
 
     def _set_boost(self, boost: float) -> None:
         if boost != self._boost:
@@ -564,10 +571,11 @@ class StagedALM(HierarchicalALM):
         progress, capped, calm = self._checked_evidence(state_dict, stage)
         pin = self._checked_pin(state_dict, stages.get("pin"), stage)
         boost = stages.get("boost", 1.0)  # (absent in older state dicts: none raised)
-        top = self.max_penalty / self.stage_penalty
+        top = self.max_penalty / self.stage_penalty if stage < len(self._levels) else 1.0  # (the last stage: none)
         if isinstance(boost, bool) or not isinstance(boost, (int, float)) or not 1 <= boost <= top:
-            raise ValueError(f"state dict stage penalty boost must be a number in [1, {top:g}] (max_penalty over "
-                             f"penalty), got {boost!r}")  # fmt: skip
+            raise ValueError(f"the state dict's stage {stage} penalty is {boost!r} times penalty; this StagedALM "
+                             f"allows 1 to {top:g} there (max_penalty {self.max_penalty:g}, penalty "
+                             f"{self.stage_penalty:g}; the last stage is never raised)")  # fmt: skip
         super()._load(state_dict)
         for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
             for n, value in checked[key].items():
@@ -628,6 +636,8 @@ class StagedALM(HierarchicalALM):
             grad, grad_max = ev.get("grad"), float(ev.get("grad_max", 0.0))
             last_change, warned = float(ev.get("last_change", math.inf)), {str(w) for w in ev.get("warned", [])}
             missing = float(ev.get("missing", math.inf))
+            if not missing >= 0:
+                raise ValueError(f"missing must be >= 0 or inf, got {missing!r}")
             caps = {int(k): Capped(float(v[0]), float(v[1])) for k, v in dict(capped).items()}
         except (TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"state dict stage evidence is malformed ({err})") from None

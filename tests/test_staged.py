@@ -247,15 +247,21 @@ def test_a_slow_stage_raises_its_penalty_and_the_next_stage_starts_again_from_it
     from problems import iterate, newton_solve
 
     case = ik_case(4)
-    alm, xs = run_staged(case, 8)
-    assert alm.stage == 2 and alm.penalty("b0") > 1e3
+    alm, xs = run_staged(case, 1)
+    x = alm.optimizer.param_groups[0]["params"][0]
+    while alm.penalty("b0") == 1e3:  # to the first raise: the calm window starts again there
+        xs += iterate(alm, case, x, 1, newton_solve)
+        assert alm.outer_iteration < 8
+    assert alm.stage == 2 and alm.state_dict()["stages"]["window"] == []
+    xs += iterate(alm, case, x, 8 - alm.outer_iteration, newton_solve)
+    assert alm.penalty("b0") > 1e4
     state = alm.state_dict()
     assert state["stages"]["boost"] == alm.penalty("b0") / 1e3
     x = xs[-1].clone().requires_grad_(True)
     other = StagedALM(torch.optim.SGD([x], lr=0.0), [ConstraintBlock(b.name, b.cone, priority=b.priority,
                       shape=b.shape, reduction="sum", dtype=F64) for b in alm.blocks])  # fmt: skip
     bad = {**state, "stages": {**state["stages"], "boost": 1e4}}  # above max_penalty / penalty
-    with pytest.raises(ValueError, match="penalty boost"):
+    with pytest.raises(ValueError, match=r"stage 2 penalty is 10000\.0 times penalty"):
         other.load_state_dict(bad)
     assert other.outer_iteration == 0 and other.penalty("b0") == 1e3
     other.load_state_dict(state)
@@ -319,8 +325,10 @@ def test_bad_arguments_name_what_is_wrong():
         StagedALM(opt, blocks, window=2)
     with pytest.raises(ValueError, match="rtol must be positive"):
         StagedALM(opt, blocks, rtol=0.0)
-    with pytest.raises(ValueError, match=r"max_penalty must be at least penalty \(1000\)"):
+    with pytest.raises(ValueError, match=r"max_penalty must be finite and at least penalty \(1000\)"):
         StagedALM(opt, blocks, max_penalty=10.0)
+    with pytest.raises(ValueError, match=r"max_penalty must be finite.*\(inf\)"):  # 1000 x 1e306 overflows
+        StagedALM(opt, blocks, penalty=1e306)
     with pytest.raises(ValueError, match="max_penalty must be finite"):
         StagedALM(opt, blocks, max_penalty=math.nan)
 
@@ -353,6 +361,11 @@ def test_a_bad_checkpoint_changes_nothing():
         alm.load_state_dict(bad)
     with pytest.raises(ValueError, match="not a StagedALM state dict"):
         alm.load_state_dict({k: v for k, v in state.items() if k != "stages"})
+    evidence = {**state["stages"]["evidence"], "missing": math.nan}  # (NaN would raise the penalty at every update)
+    with pytest.raises(ValueError, match=r"evidence is malformed.*missing"):
+        alm.load_state_dict({**state, "stages": {**state["stages"], "evidence": evidence}})
+    with pytest.raises(ValueError, match="the last stage is never raised"):  # case 7 ran 8: in its last stage
+        alm.load_state_dict({**state, "stages": {**state["stages"], "boost": 10.0}})
     after = (alm.stage, alm.stage_ends, alm.shift("b1"), alm.multipliers("b0"), alm.outer_iteration)
     assert before[:2] == after[:2] and before[4] == after[4]
     assert torch.equal(before[2], after[2]) and torch.equal(before[3], after[3])
@@ -451,7 +464,7 @@ def test_inexact_inner_solves_never_present_a_wrong_shift_as_settled(optimizer, 
     assert str(rep).startswith("StagedALM report")
     right = alm.stage == 2 and float((alm.shift("b1") - torch.tensor([2.0, 0.0], dtype=F64)).abs().max()) <= 1e-2
     assert right or rep.levels[1].status == "not settled", (alm.stage, alm.stage_ends, alm.shift("b1"), str(rep))
-    assert all(alm.penalty(b.name) == 1e3 for b in alm.blocks)  # a stage's penalty is raised only on exact solves
+    assert all(alm.penalty(b.name) == 1e3 for b in alm.blocks)  # never stationary here: the penalty is never raised
 
 
 def test_an_update_with_no_rows_of_the_stage_is_no_evidence():
