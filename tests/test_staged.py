@@ -69,6 +69,18 @@ def level_shift_norms(alm, case):
     return [math.sqrt(v) for v in out]
 
 
+def reaches_1e_6_and_stays(case, outer, within, shift_abs):
+    """StagedALM with Newton solves for ``outer`` iterations: within 1e-6 from iteration ``within`` at the latest
+    and to the end, the levels' shift norms the exact ones; returns the ALM."""
+    alm, xs = run_staged(case, outer)
+    errs = errors(case, xs)
+    first = reached(errs, 1e-6)
+    assert first is not None and first <= within, f"error {errs[-1]:.2e} after {outer}, stage {alm.stage}"
+    assert max(errs[first - 1 :]) <= 1e-6
+    assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=shift_abs)
+    return alm
+
+
 def random_cases():
     from problems import random_case
 
@@ -122,12 +134,7 @@ def test_an_infeasible_level_touching_a_curved_level_reaches_1e_6_within_100(cas
     """The shifted problem of a level that touches a ball or a cone above it has no Lagrange multiplier; before the
     pin its last stage drifted from the stage's point to 2.5e-2 (case 4) and came back sublinearly (2.5e-2 after
     100 outer iterations). Measured now: 1e-6 from outer iteration 25 to 33, every penalty 1e3."""
-    alm, xs = run_staged(case, 45)
-    errs = errors(case, xs)
-    first = reached(errs, 1e-6)
-    assert first is not None and first <= 40, f"error {errs[-1]:.2e} after 45"
-    assert max(errs[first - 1 :]) <= 1e-6
-    assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=1e-8)
+    alm = reaches_1e_6_and_stays(case, 45, within=40, shift_abs=1e-8)
     assert all(alm.penalty(f"b{k}") <= 1e4 for k in range(len(case.blocks)))
 
 
@@ -212,13 +219,7 @@ def test_differential_ik_stacks_reach_1e_6_within_30_and_stay(seed):
     unbounded growth reached these within 30, and blew up seed 1 (error 1e-7 at outer iteration 31, 2.3e-3 at 44,
     1.8 at 60). Measured on seeds 0-19 now: 13-21 outer iterations, except seed 11, which stalls (see
     benchmarks/README.md)."""
-    case = ik_case(seed)
-    alm, xs = run_staged(case, 45)
-    errs = errors(case, xs)
-    first = reached(errs, 1e-6)
-    assert first is not None and first <= 30, f"error {errs[-1]:.2e} after 45, stage {alm.stage}"
-    assert max(errs[first - 1 :]) <= 1e-6
-    assert level_shift_norms(alm, case) == pytest.approx(case.residuals, abs=1e-7)
+    reaches_1e_6_and_stays(ik_case(seed), 45, within=30, shift_abs=1e-7)
 
 
 def test_a_pin_that_pushes_the_iterate_is_taken_back():
