@@ -43,11 +43,12 @@ later update with a stationary inner solve whose parameters moved by more than `
 growths in a row, the pin pushes instead of holding: those growths are taken back and it grows
 no more. It pins the directions in which curved levels part (see the theory page).
 
-A stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular
-value of the active constraints above. After a stationary inner solve whose shifted constraints
-above still miss by more than ``tol`` and by more than :data:`PROGRESS` of what they missed at the
-stage's last such update, the stage's penalty goes up by 10 (to at most ``max_penalty``); the next
-stage starts again at ``penalty``. Any stationary solve can raise it (a full-batch SGD too).
+A stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular value
+of the active constraints above (a one-sided row counted only in the direction it blocks). After a
+stationary inner solve whose shifted constraints above still miss by more than ``tol`` and by more
+than :data:`PROGRESS` of what they missed at the stage's last such update, the stage's penalty goes
+up by 10 (to at most ``max_penalty``); the next stage starts again at ``penalty``. Any stationary
+solve can raise it (a full-batch SGD too).
 
 With ``objective_weight`` :math:`\omega = 0` (the default) a stage's shift is exact; a
 positive :math:`\omega` keeps the objective in play during the stages (useful when the
@@ -147,14 +148,14 @@ class StagedALM(HierarchicalALM):
             its cap reads "not settled" in the report; :attr:`capped` gives the estimate's last change and the
             gradient's ratio to its largest, which say how far from settled it was.
         max_penalty: The most a slow stage raises its penalty to (default ``1000 * penalty``; ``penalty``: never
-            raised). After a stationary inner solve whose shifted constraints above still miss by more than ``tol``
-            and by more than half of what they missed at the stage's last stationary update, the stage's penalty
-            goes up by 10: a stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest
-            singular value of the active constraints above, not :math:`w/(w+\gamma)`. Each stage starts again at
-            ``penalty``; a raise empties the calm window (estimates at two penalties are no window). The raise
-            follows the stationarity test (``grad_tol``), not the optimizer: a few steps of SGD or Adam never pass
-            it, but a full-batch SGD run to its gradient tolerance does, and a fixed step can then be too long for
-            the raised penalty (give ``max_penalty=penalty``); in float32 a ``grad_tol`` of 1e-6 is seldom met.
+            raised). After a stationary inner solve whose shifted constraints above still miss by more than ``tol`` and
+            by more than half of what they missed at the stage's last stationary update, the stage's penalty goes up by
+            10: a stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular value of
+            the active constraints above (one-sided rows counted one way), not :math:`w/(w+\gamma)`. Each stage starts
+            again at ``penalty``; a raise empties the calm window (estimates at two penalties are no window). The raise
+            follows the stationarity test (``grad_tol``), not the optimizer: a few steps of SGD or Adam never pass it,
+            but a full-batch SGD run to its gradient tolerance does, and a fixed step can then be too long for the
+            raised penalty (give ``max_penalty=penalty``); in float32 a ``grad_tol`` of 1e-6 is seldom met.
         **kwargs: As for :class:`~lexalm.HierarchicalALM` (``device``,
             ``multipliers``, ``feasibility_tol``, ``check_values``).
 

@@ -456,6 +456,20 @@ def arm_jacobian(q):
                       np.stack(axes[:7], axis=1)])  # fmt: skip
 
 
+def ik_stack(seed: int):
+    """The data of :func:`ik_case`: the task's Jacobian ``J`` and target ``v``, the joint limits as ``G dq <= h``
+    (upper rows first) and the posture target."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-2, 2, 7)
+    J = arm_jacobian(q)
+    hi, lo = np.minimum(0.5, 2.5 - q), np.maximum(-0.5, -2.5 - q)
+    v = rng.normal(size=6) * rng.uniform(0.02, 0.3)
+    posture = 0.5 * (rng.uniform(-1, 1, 7) - q)
+    return J, v, np.vstack([np.eye(7), -np.eye(7)]), np.concatenate([hi, -lo]), posture
+
+
 def ik_case(seed: int) -> Case:
     """A seeded differential-IK stack of :data:`ARM`: joint limits | a 6-D flange velocity task | a posture task.
 
@@ -467,15 +481,50 @@ def ik_case(seed: int) -> Case:
     import numpy as np
     from exact import QPLevel, lexicographic
 
-    rng = np.random.default_rng(seed)
-    q = rng.uniform(-2, 2, 7)
-    J = arm_jacobian(q)
-    hi, lo = np.minimum(0.5, 2.5 - q), np.maximum(-0.5, -2.5 - q)
-    v = rng.normal(size=6) * rng.uniform(0.02, 0.3)
-    posture = 0.5 * (rng.uniform(-1, 1, 7) - q)
-    G, h, none = np.vstack([np.eye(7), -np.eye(7)]), np.concatenate([hi, -lo]), (np.zeros((0, 7)), np.zeros(0))
+    J, v, G, h, posture = ik_stack(seed)
+    none = (np.zeros((0, 7)), np.zeros(0))
     levels = [QPLevel(*none, G, h), QPLevel(J, v, *none), QPLevel(np.eye(7), posture, *none)]
     x, violation = lexicographic(np.zeros(7), levels)
     blocks = [Block(0, NP, lin(G.tolist(), h.tolist()), (14,)), Block(1, Z, lin(J.tolist(), v.tolist()), (6,)),
               Block(2, Z, lin(np.eye(7).tolist(), posture.tolist()), (7,))]  # fmt: skip
     return Case(f"ik-{seed}", [0.0] * 7, blocks, x.tolist(), violation)
+
+
+def ik_conditioning(seed: int) -> tuple[float, list[float]] | None:
+    r"""How fast leaving the lexicographic point of the levels above the posture costs violation of them: the
+    :math:`\sigma` of a posture stage's rate :math:`w/(w+\gamma\sigma^2)`, with one-sided rows counted one way.
+
+    At the exact answer :math:`x^*` with active limit rows :math:`A`, :math:`\sigma = \min_{\|u\|=1}
+    \|(J u,\ (G_A u)_+)\|`: a limit row that ``u`` leaves (:math:`G_i u \le 0`) costs nothing, so this can be far
+    below the smallest singular value of the stacked active rows. Enumerated here over the sets of rows left (the
+    smallest singular vector of the rows kept, where it leaves the others): an upper bound on the minimum, and the
+    direction returned costs at most that much. ``None`` where the levels above leave more than a point (a zero value: the posture
+    level then picks within a face, and its own rows condition the stage).
+    """
+    import itertools
+
+    import numpy as np
+
+    J, _, G, h, _ = ik_stack(seed)
+    x = np.array(ik_case(seed).answer)
+    active = np.flatnonzero(np.abs(G @ x - h) < 1e-7)
+    best: tuple[float, np.ndarray] | None = None
+    for k in range(len(active) + 1):
+        for left in itertools.combinations(active, k):
+            kept = np.vstack([J, G[[i for i in active if i not in left]]])
+            _, s, vt = np.linalg.svd(kept)
+            value = s[-1] if kept.shape[0] >= kept.shape[1] else 0.0
+            for u in (vt[-1], -vt[-1]):
+                if all(G[i] @ u <= 1e-12 for i in left) and (best is None or value < best[0]):
+                    best = (float(value), u)
+    assert best is not None  # (leaving no row is always allowed)
+    return None if best[0] < 1e-10 else (best[0], best[1].tolist())
+
+
+if __name__ == "__main__":  # python tests/problems.py: the conditioning of the IK stacks (benchmarks/README.md)
+    import warnings
+
+    warnings.simplefilter("ignore")  # (cvxpy's accuracy notes)
+    for seed in range(20):
+        found = ik_conditioning(seed)
+        print(f"ik-{seed}: sigma {'- (a face for the posture)' if found is None else f'{found[0]:.3g}'}")

@@ -222,6 +222,34 @@ def test_differential_ik_stacks_reach_1e_6_within_30_and_stay(seed):
     reaches_1e_6_and_stays(ik_case(seed), 45, within=30, shift_abs=1e-7)
 
 
+def test_ik_seed_11_is_near_degenerate_and_its_report_says_not_settled():
+    """IK seed 11 stalls 0.29 from the exact answer (0.4 at 100 outer iterations). Its stack is not well conditioned
+    although the smallest singular value of its active rows above the posture (the task and two limits, stacked)
+    is 0.3: J's null direction leaves one active limit and runs almost along the other, so a point 0.28 from the
+    answer keeps the task's residual and violates that limit by under 1e-5 (``problems.ik_conditioning``: sigma
+    1.75e-5 counting one-sided rows one way; every other seed's is at least 1.2e-3 or leaves a face to the posture).
+    The posture stage's rate w/(w + gamma sigma^2) then needs gamma near 1e10; the report must not call the
+    level's figures an answer."""
+    import numpy as np
+    from problems import ik_conditioning, ik_stack
+
+    J, _, G, h, _ = ik_stack(11)
+    x = np.array(ik_case(11).answer)
+    active = np.abs(G @ x - h) < 1e-7
+    assert np.linalg.svd(np.vstack([J, G[active]]), compute_uv=False)[-1] > 0.25
+    sigma, u = ik_conditioning(11)
+    assert sigma < 2e-5
+    far = x + 0.4 * np.array(u)  # checked on the constraints themselves, not on the enumeration
+    assert np.abs(far - x).max() > 0.28 and np.abs(J @ far - J @ x).max() < 1e-5
+    assert np.maximum(G @ far - h, 0).max() < 1e-5
+    assert all(c is None or c[0] > 1e-3 for c in map(ik_conditioning, [s for s in range(20) if s != 11]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (cvxpy's accuracy notes; the stage's stall warning comes after 50)
+        alm, xs = run_staged(ik_case(11), 30)
+    assert max(errors(ik_case(11), xs)[-5:]) > 0.2 and alm.stage == 2
+    assert alm.report().levels[2].status == "not settled"
+
+
 def test_a_pin_that_pushes_the_iterate_is_taken_back():
     """IK seed 1 (the task feasible) at penalty 1e3 throughout (``max_penalty=1e3``, as on the main branch before):
     its pin grows while the error falls, then pushes (before: the error doubled with each growth, 1e-7 at outer
