@@ -498,8 +498,8 @@ def ik_conditioning(seed: int) -> tuple[float, list[float]] | None:
     \|(J u,\ (G_A u)_+)\|`: a limit row that ``u`` leaves (:math:`G_i u \le 0`) costs nothing, so this can be far
     below the smallest singular value of the stacked active rows. Enumerated here over the sets of rows left (the
     smallest singular vector of the rows kept, where it leaves the others): an upper bound on the minimum, and the
-    direction returned costs at most that much. ``None`` where the levels above leave more than a point (a zero value: the posture
-    level then picks within a face, and its own rows condition the stage).
+    direction returned costs at most that much. ``None`` where the levels above leave more than a point (a zero
+    value: the posture level then picks within a face, and its own rows condition the stage).
     """
     import itertools
 
