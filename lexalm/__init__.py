@@ -7,6 +7,7 @@ lexicographic closest-feasible problem.
 
 from . import cones, functional, schedules
 from .alm import HierarchicalALM
+from .batch import Batch, BatchReport
 from .block import ConstraintBlock
 from .report import BlockReport, LevelReport, Report
 from .schedules import ScheduleWarning
@@ -16,6 +17,8 @@ from .update import OuterUpdate
 __version__ = "0.1.0"
 
 __all__ = [
+    "Batch",
+    "BatchReport",
     "BlockReport",
     "ConstraintBlock",
     "HierarchicalALM",

@@ -339,6 +339,12 @@ def run_staged(case: Case, outer: int, **kwargs) -> tuple[HierarchicalALM, list[
     return alm, iterate(alm, case, x, outer, newton_solve)
 
 
+def errors(case: Case, xs: Sequence[Tensor]) -> list[float]:
+    """Each iterate's distance to the case's exact answer."""
+    answer = torch.tensor(case.answer, dtype=torch.float64)
+    return [float((x - answer).norm()) for x in xs]
+
+
 def reached(errors: Sequence[float], tol: float) -> int | None:
     """The first outer iteration (1-based) from which every error is at most ``tol``; None if the last is above."""
     if not errors or errors[-1] > tol:

@@ -17,6 +17,7 @@ from problems import (
     CASES,
     Block,
     Case,
+    errors,
     ik_case,
     objective,
     reached,
@@ -55,11 +56,6 @@ def cylinder_case() -> Case:
         [1.0, 1.0, 0.0],
         [0.0, math.sqrt(2)],
     )
-
-
-def errors(case, xs):
-    answer = torch.tensor(case.answer, dtype=F64)
-    return [float((x - answer).norm()) for x in xs]
 
 
 def level_shift_norms(alm, case):

@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt
 import torch
 from torch.func import grad, hessian
 
-from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
+from lexalm import Batch, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -28,18 +28,21 @@ c = torch.tensor([1.0, 2.0, 3.0], dtype=F64)
 answer = torch.tensor([0.5, 1.5, -1.0], dtype=F64)
 
 
-def residuals(x):
-    return {"high": (x[0] + x[1] - 2).reshape(1), "low": torch.stack([x[0] + x[1], x[2] + 1])}
+def residuals(x, a=2.0):
+    """x0 + x1 >= a over (x0 + x1 <= 0, x2 <= -1); for one x of shape (3,), or a batch of shape (G, 3) (and a of
+    shape (G,): one problem per row, used at the end)."""
+    s = x[..., 0] + x[..., 1]
+    return {"high": (s - a).unsqueeze(-1), "low": torch.stack([s, x[..., 2] + 1], -1)}
 
 
-def newton(alm, x):
+def newton(alm, x, a=2.0):
     """Exact inner solve: Newton steps (the pseudo-inverse where the Hessian is singular) with backtracking.
 
     Like a torch optimizer it leaves the gradient at the point it returns in ``x.grad``: StagedALM reads it to
     tell a settled stage from a stalled solver."""
 
     def lagrangian(v):
-        return alm.lagrangian(0.5 * (v - c).square().sum(), residuals(v))
+        return alm.lagrangian(0.5 * (v - c).square().sum(), residuals(v, a))
 
     v = x.detach().clone()
     for _ in range(50):
@@ -118,3 +121,37 @@ for label, (_, errors) in runs.items():
     print(f"{label:45s} 1e-4 from {reached(errors, 1e-4)!s:>5}, 1e-6 from {reached(errors, 1e-6)!s:>5}, "
           f"error after 100: {errors[-1]:.1e}")  # fmt: skip
 print("stages ended at outer iterations", staged.stage_ends, "; low level's shift", staged.shift("low").tolist())
+
+# %%
+# Many problems at once: ``Batch``
+# --------------------------------
+#
+# Independent problems that share a loop (one IK step per arm configuration,
+# one controller per scene) are a :class:`lexalm.Batch`: one ALM per problem,
+# each over its own parameters, with row ``g`` of every residual belonging to
+# problem ``g``. Here four versions of the case, :math:`x_0 + x_1 \ge a_g` with
+# :math:`a = (2, -1, 1, 0.5)`: where :math:`a_g \le 0` the low level is feasible,
+# elsewhere its shift is :math:`a_g`. The residuals of all four come from one
+# expression; each problem ends its own stages (one StagedALM over the stacked
+# rows would end a stage only when every problem's row had settled). The exact
+# answers project :math:`(1, 2)` onto :math:`x_0 + x_1 = \max(a_g, 0)`, with
+# :math:`x_2 = -1`: :math:`(0.5, 1.5)`, :math:`(-0.5, 0.5)`, :math:`(0, 1)`,
+# :math:`(-0.25, 0.75)`.
+
+a = torch.tensor([2.0, -1.0, 1.0, 0.5], dtype=F64)
+xs = [c.clone().requires_grad_(True) for _ in a]
+blocks = [
+    ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), reduction="sum", dtype=F64),
+    ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), reduction="sum", dtype=F64),
+]
+batch = Batch([StagedALM(torch.optim.SGD([x], lr=0.0), blocks) for x in xs])
+for _ in range(30):
+    for alm, x, a_g in zip(batch, xs, a):
+        newton(alm, x, float(a_g))  # each problem's exact inner solve
+    batch.update_multipliers(residuals(torch.stack(xs).detach(), a))
+print(batch.report())
+for g, (alm, x) in enumerate(zip(batch, xs)):
+    print(
+        f"problem {g}: stages ended at {alm.stage_ends}, x = {[round(v, 6) for v in x.tolist()]}, "
+        f"low level's shift {[round(v, 6) for v in alm.shift('low').tolist()]}"
+    )

@@ -1,0 +1,251 @@
+"""Batch: independent problems in one loop, each with its own stages, shifts and statuses.
+
+The truth is the problems run one by one (and, for the IK stacks, their exact answers from cvxpy): a batch must do
+what separate runs do, whatever the other problems in it do.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from problems import Block, Case, errors, ik_case, newton_solve, reached, run_staged
+
+from lexalm import Batch, BatchReport, ConstraintBlock, HierarchicalALM, StagedALM, cones
+
+F64 = torch.float64
+
+
+def staged_for(case, x):
+    blocks = [ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+              for k, b in enumerate(case.blocks)]  # fmt: skip
+    return StagedALM(torch.optim.SGD([x], lr=0.0), blocks)
+
+
+def batched_residuals(cases, X):
+    """Every block's residual for the whole batch in one expression per block: ``A_g x_g - b_g`` by einsum."""
+    out = {}
+    for k in range(len(cases[0].blocks)):
+        A = torch.stack([torch.tensor(c.blocks[k].fn.A, dtype=X.dtype) for c in cases])
+        b = torch.stack([torch.tensor(c.blocks[k].fn.b, dtype=X.dtype) for c in cases])
+        out[f"b{k}"] = torch.einsum("gij,gj->gi", A, X) - b
+    return out
+
+
+@pytest.mark.convergence
+def test_ik_batch_of_20_matches_the_single_runs_and_a_hard_problem_holds_back_no_other():
+    """The 20 IK stacks of ``tests/problems.py`` (limits | 6-D task | posture) in one batch, exact inner solves:
+    each problem ends its stages when its single run does, on the same iterates; the 19 well-conditioned ones reach
+    their exact answers (cvxpy) within 1e-6 while the near-degenerate seed 11 stays "not settled" on its posture
+    level, and the batch report names it."""
+    cases = [ik_case(s) for s in range(20)]
+    xs = [torch.tensor(c.c, dtype=F64, requires_grad=True) for c in cases]
+    batch = Batch([staged_for(c, x) for c, x in zip(cases, xs, strict=True)])
+    trajectories: list[list[torch.Tensor]] = [[] for _ in cases]
+    for _ in range(30):
+        for alm, case, x in zip(batch, cases, xs, strict=True):
+            newton_solve(alm, case, x)
+        batch.update_multipliers(batched_residuals(cases, torch.stack(xs).detach()))
+        for g, x in enumerate(xs):
+            trajectories[g].append(x.detach().clone())
+    for g, case in enumerate(cases):
+        alone, alone_xs = run_staged(case, 30)
+        assert batch[g].stage_ends == alone.stage_ends, case.name
+        assert max(float((a - b).abs().max()) for a, b in zip(trajectories[g], alone_xs, strict=True)) < 1e-9
+        first = reached(errors(case, trajectories[g]), 1e-6)
+        if g == 11:
+            assert first is None and batch[g].stage == 2
+        else:  # (13-21 outer iterations alone: the README's IK figures)
+            assert first is not None and first <= 25 and batch[g].stage == 3, case.name
+    report = batch.report()
+    assert isinstance(report, BatchReport) and len(report) == 20
+    assert report.problems(2, "not settled") == [11]
+    assert report.problems(2, "infeasible") == [g for g in range(20) if g != 11]
+    lines = str(report).splitlines()  # a title, a header, a rule, then one line per problem
+    assert lines[0] == "Batch of 20 StagedALM problems at outer iteration 30" and len(lines) == 3 + 20
+    assert [line.split()[0] for line in lines[3:]] == [str(g) for g in range(20)] and "not settled" in lines[3 + 11]
+
+
+@pytest.mark.convergence
+def test_as_one_problem_of_stacked_rows_a_hard_problem_holds_back_every_other():
+    """What a user had before a Batch: four IK stacks (seed 11 among them) as one problem of stacked rows and
+    concatenated parameters share one stage index, and the last stage (the objective's) had not begun after 30
+    outer iterations, where in a batch the other three begin theirs by outer iteration 16."""
+    cases = [ik_case(s) for s in (3, 11, 5, 8)]
+
+    def stacked_fn(k):
+        return lambda v: torch.cat([c.blocks[k].fn(v[7 * g : 7 * g + 7]) for g, c in enumerate(cases)])
+
+    stacked = Case("ik-stacked", [v for c in cases for v in c.c],
+                   [Block(b.level, b.cone, stacked_fn(k), (4 * b.shape[0],)) for k, b in enumerate(cases[0].blocks)],
+                   [v for c in cases for v in c.answer], [])  # fmt: skip
+    alm, _ = run_staged(stacked, 30)
+    assert alm.stage < 3
+
+
+def adam_problems(targets):
+    """Case 7's levels (x0 + x1 >= 2 over (x0 + x1 <= 0, x2 <= -1)) with the objective's target per problem."""
+    xs = [torch.zeros(3, requires_grad=True) for _ in targets]
+    alms = [HierarchicalALM(torch.optim.Adam([x], lr=1e-2), [
+        ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,)),
+        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,))]) for x in xs]  # fmt: skip
+    return xs, alms
+
+
+def case7_residuals(X):
+    return {"high": (X[:, 0] + X[:, 1] - 2).unsqueeze(1), "low": torch.stack([X[:, 0] + X[:, 1], X[:, 2] + 1], 1)}
+
+
+def test_adam_batch_is_bit_for_bit_the_separate_loops():
+    """One backward of the summed Lagrangians and one step: each problem's Adam sees exactly its own gradient."""
+    targets = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [-2.0, 5.0, -3.0]])
+    xs, alms = adam_problems(targets)
+    batch = Batch(alms)
+    for _ in range(15):
+        for _ in range(50):
+            batch.zero_grad()
+            X = torch.stack(xs)
+            batch.lagrangian(0.5 * (X - targets).square().sum(1), case7_residuals(X)).backward()
+            batch.step()
+        batch.update_multipliers(case7_residuals(torch.stack(xs).detach()))
+    for g in range(3):
+        (x,), (alm,) = adam_problems(targets[g : g + 1])
+        for _ in range(15):
+            for _ in range(50):
+                alm.zero_grad()
+                alone = {k: v[0] for k, v in case7_residuals(x[None]).items()}
+                alm.lagrangian(0.5 * (x - targets[g]).square().sum(), alone).backward()
+                alm.step()
+            alm.update_multipliers({k: v[0] for k, v in case7_residuals(x.detach()[None]).items()})
+        assert torch.equal(x.detach(), xs[g].detach())
+        assert torch.equal(alm.multipliers("low"), batch[g].multipliers("low"))
+        assert alm.report().levels[1].status == batch.report()[g].levels[1].status
+
+
+def small_batch():
+    xs, alms = adam_problems([0, 1, 2])
+    batch = Batch(alms)
+    batch.update_multipliers(case7_residuals(torch.stack(xs).detach() + 1))
+    return xs, batch
+
+
+def tables(batch):
+    return [(a.outer_iteration, a.multipliers("high").clone(), a.multipliers("low").clone()) for a in batch]
+
+
+def same(a, b):
+    return all(i == j and torch.equal(h, k) and torch.equal(l, m) for (i, h, l), (j, k, m) in zip(a, b, strict=True))
+
+
+def test_bad_residuals_name_the_block_or_problem_and_change_nothing():
+    xs, batch = small_batch()
+    before = tables(batch)
+    X = torch.stack(xs).detach()
+    with pytest.raises(ValueError, match=r"block 'low'.*leading dim.*want 3.*\(2, 2\)"):
+        batch.update_multipliers({"high": case7_residuals(X)["high"], "low": case7_residuals(X)["low"][:2]})
+    bad = case7_residuals(X)
+    bad["low"] = bad["low"].clone()
+    bad["low"][2, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"^problem 2: .*'low'"):
+        batch.update_multipliers(bad)
+    with pytest.raises(ValueError, match=r"objectives: need one loss per problem \(3\), got 2"):
+        batch.lagrangian([torch.tensor(0.0)] * 2, case7_residuals(X))
+    with pytest.raises(KeyError, match=r"problem 0: .*missing block"):
+        batch.update_multipliers({"high": case7_residuals(X)["high"]})
+    assert same(tables(batch), before)
+
+
+def test_a_failed_commit_takes_the_earlier_problems_back(monkeypatch):
+    xs, batch = small_batch()
+    before = tables(batch)
+
+    def fail(staged):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(batch[2], "_commit", fail)
+    with pytest.raises(RuntimeError, match="problem 2: disk full"):
+        batch.update_multipliers(case7_residuals(torch.stack(xs).detach() + 2))
+    assert same(tables(batch), before)
+
+
+def test_construction_refuses_shared_state_and_mismatched_problems():
+    x = torch.zeros(3, requires_grad=True)
+    opt = torch.optim.SGD([x], lr=0.1)
+    block = ConstraintBlock("c", cones.Nonpositive(), shape=(1,))
+    with pytest.raises(ValueError, match="at least one"):
+        Batch([])
+    with pytest.raises(TypeError, match="problem 1: expected a HierarchicalALM"):
+        Batch([HierarchicalALM(opt, [block]), opt])
+    alm = HierarchicalALM(opt, [block])
+    with pytest.raises(ValueError, match=r"problems \[0, 1\] share one ALM"):
+        Batch([alm, alm])
+    with pytest.raises(ValueError, match=r"problems \[0, 1\] share one base optimizer"):
+        Batch([alm, HierarchicalALM(opt, [block])])
+    with pytest.raises(ValueError, match="problems 0 and 1 share parameters"):
+        Batch([alm, HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block])])
+    other = HierarchicalALM(
+        torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
+        [ConstraintBlock("c", cones.Nonpositive(), shape=(1,)), ConstraintBlock("d", cones.Zero(), priority=1)],
+    )
+    with pytest.raises(ValueError, match=r"problem 1 has levels \[\['c'\], \['d'\]\]"):
+        Batch([alm, other])
+
+
+def test_state_dict_round_trip_and_a_refused_load_changes_nothing():
+    _, batch = small_batch()
+    saved = copy.deepcopy(batch.state_dict())
+    _, fresh = adam_problems([0, 1, 2])
+    again = Batch(fresh)
+    again.load_state_dict(saved)
+    assert same(tables(again), tables(batch))
+    before = tables(again)
+    with pytest.raises(ValueError, match="not the state dict of a Batch of 3 problems"):
+        again.load_state_dict({"problems": saved["problems"][:2]})
+    wrong = copy.deepcopy(saved)
+    wrong["problems"][1]["multipliers"]["low"] = torch.ones(5)
+    with pytest.raises(ValueError, match=r"^problem 1: "):
+        again.load_state_dict(wrong)
+    assert same(tables(again), before)
+    twin = copy.deepcopy(batch)
+    assert same(tables(twin), tables(batch)) and twin[0] is not batch[0]
+
+
+def test_lbfgs_closures_get_their_problem():
+    """``step(closure)`` calls ``closure(g)`` for each problem's LBFGS: the batch ends where single runs end."""
+    targets = torch.tensor([[1.0, 2.0, 3.0], [-2.0, 5.0, -3.0]], dtype=F64)
+
+    def problems(n):
+        xs = [torch.zeros(3, dtype=F64, requires_grad=True) for _ in range(n)]
+        return xs, [HierarchicalALM(torch.optim.LBFGS([x], max_iter=100, line_search_fn="strong_wolfe"), [
+            ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=F64),
+            ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=F64)]) for x in xs]  # fmt: skip
+
+    xs, alms = problems(2)
+    batch = Batch(alms)
+
+    def closure(g):
+        batch[g].zero_grad()
+        alone = {k: v[0] for k, v in case7_residuals(xs[g][None]).items()}
+        loss = batch[g].lagrangian(0.5 * (xs[g] - targets[g]).square().sum(), alone)
+        loss.backward()
+        return loss
+
+    for _ in range(10):
+        losses = batch.step(closure)
+        batch.update_multipliers(case7_residuals(torch.stack(xs).detach()))
+    assert len(losses) == 2 and all(isinstance(v, torch.Tensor) for v in losses)
+    for g in range(2):
+        (x,), (alm,) = problems(1)
+
+        def alone_closure(x=x, alm=alm, g=g):
+            alm.zero_grad()
+            alone = {k: v[0] for k, v in case7_residuals(x[None]).items()}
+            loss = alm.lagrangian(0.5 * (x - targets[g]).square().sum(), alone)
+            loss.backward()
+            return loss
+
+        for _ in range(10):
+            alm.step(alone_closure)
+            alm.update_multipliers({k: v[0] for k, v in case7_residuals(x.detach()[None]).items()})
+        assert torch.equal(x.detach(), xs[g].detach())
