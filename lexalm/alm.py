@@ -10,7 +10,7 @@ applies, block by block,
 and advances the outer counter ``i``. All the math is in :mod:`lexalm.functional`.
 
 Who writes what: the multiplier tables (:class:`~lexalm.multipliers.MultiplierTable`)
-are written only by :meth:`HierarchicalALM._commit` (an outer update) and
+are written only by the writes :meth:`HierarchicalALM._prepare` returns (an outer update) and
 :meth:`~HierarchicalALM.load_state_dict`; the outer state
 (:class:`~lexalm.state.OuterState`) is replaced whole by the same two.
 :class:`~lexalm.update.OuterUpdate` only stages chunks.
@@ -38,7 +38,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import caller_level, nonnegative_int, positive_finite
+from ._checks import caller_level, deferred_warnings, nonnegative_int, positive_finite
 from .block import ConstraintBlock
 from .checkpoint import FORMAT_VERSION, block_record, dump_history, load_history, mismatches, upgrade
 from .distributed import sync_for
@@ -340,7 +340,7 @@ class HierarchicalALM(Optimizer):
         is given twice.
         """
         parse_some = partial(self._parse, require_all=False)
-        return OuterUpdate(self._blocks, parse_some, self._evaluate_update, self._commit, self._sync is not None,
+        return OuterUpdate(self._blocks, parse_some, self._evaluate_update, self._prepare, self._sync is not None,
                            version=lambda: self._state)  # fmt: skip
 
     def report(self, residuals: Mapping[str, Residual] | None = None) -> Report:
@@ -535,8 +535,9 @@ class HierarchicalALM(Optimizer):
         """Called once an outer update is committed (``i`` already advanced), with its chunks; a variant's state."""
 
     # ------------------------------------------------------------------ internals
-    def _commit(self, staged: Staged) -> None:
-        """Write an outer update: every check first (nothing written if one fails), then tables, state, penalties.
+    def _prepare(self, staged: Staged) -> Callable[[], None]:
+        """Every check of an outer update (nothing is written if one fails); returns the writes: tables, state,
+        penalties, then the variant's :meth:`_advance` (warnings it gives come after all of its writes).
 
         Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
         blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
@@ -568,19 +569,23 @@ class HierarchicalALM(Optimizer):
                 figures[name] = sync.reduce_stats(figures[name])
         state = self._next_state(figures, staged.shapes)
         _warn(settled)  # before the writes: an error changes nothing
-        # everything is checked: write
-        self._settle(settled)
-        for name, chunks in results.items():
-            table = self._tables[name]
-            table.allocate(staged.shapes[name])
-            if name in shared:
-                table.write(None, shared[name])
-            else:
-                for chunk in chunks:
-                    table.write(chunk.index, chunk.multipliers)
-        self._state = state
-        self._penalties.set(self._in_force(penalties))
-        self._advance(results)
+
+        def write() -> None:  # everything is checked
+            self._settle(settled)
+            for name, chunks in results.items():
+                table = self._tables[name]
+                table.allocate(staged.shapes[name])
+                if name in shared:
+                    table.write(None, shared[name])
+                else:
+                    for chunk in chunks:
+                        table.write(chunk.index, chunk.multipliers)
+            self._state = state
+            self._penalties.set(self._in_force(penalties))
+            with deferred_warnings():  # a warning made an error interrupts no write
+                self._advance(results)
+
+        return write
 
     def _next_state(self, figures: Mapping[str, RowStats], shapes: Mapping[str, tuple[int, ...]]) -> OuterState:
         """The state after an update with ``figures``: the counter advanced, each level's history extended."""

@@ -10,31 +10,43 @@ own base optimizer over that problem's parameters) and routes the rows:
 - **Grouping.** Row :math:`g` (the leading dim) of every block's residual, and entry
   :math:`g` of the objective, belong to problem :math:`g`. The residuals can be computed
   for the whole batch at once (stack the problems' parameters) and given as one tensor
-  per block; or as a sequence of :math:`G` residuals (anything an ALM takes, rows by
-  index too) where the problems' shapes differ.
+  per block; or as a list of :math:`G` residuals (anything an ALM takes: a problem's
+  ``(values, index)`` pair of rows by index too) where the problems' shapes differ.
 - **Independence.** The problems share no parameters, so the sum of their Lagrangians
   has, for problem :math:`g`'s parameters, exactly problem :math:`g`'s gradient: one
   ``backward`` of :meth:`Batch.lagrangian` and one :meth:`Batch.step` do what :math:`G`
   separate loops would (bit for bit where the batched residuals are, see the tests), and
   each problem's stage, frozen shifts, penalties and status evolve on its own evidence.
 
-The batch is a thin delegating object: every verb calls the same verb of each problem's
-ALM; ``batch[g]`` is problem :math:`g`'s ALM. Its cost is :math:`G` Python-level calls per
-verb, so it suits tens to hundreds of problems, not millions (for those, one ALM over all
-rows is the tool, with one status per level).
+The batch is a thin delegating object, not an optimizer: every verb calls the same verb of
+each problem's ALM, and ``batch[g]`` is problem :math:`g`'s ALM (an LR scheduler goes on
+each problem's ALM). An outer update checks every problem's residuals before it writes any
+(:meth:`Batch.update_multipliers`), and a load every problem's state dict. Its cost is
+:math:`G` Python-level calls per verb, so it suits tens to hundreds of problems, not
+millions (for those, one ALM over all rows is the tool, with one status per level).
+
+A batched residual's row :math:`g` is problem :math:`g`'s even where its ALM does not use
+it (a :class:`~lexalm.StagedALM` before that level's stage): a NaN there reaches problem
+:math:`g`'s gradient through the batched expression (0 · NaN), as it would not in a
+separate run; it reaches no other problem. Which parameters a problem owns is checked when
+the batch is made, not after (a parameter group added later to one problem's optimizer is
+the user's to keep apart).
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, get_args
 
 from torch import Tensor
 
+from ._checks import deferred_warnings
 from .alm import HierarchicalALM
 from .report import Report
+from .status import Status
 
 __all__ = ["Batch", "BatchReport"]
 
@@ -60,8 +72,17 @@ class BatchReport:
         """Per problem, each level's status (highest priority first)."""
         return [[lv.status for lv in r.levels] for r in self.reports]
 
-    def problems(self, level: int, status: str) -> list[int]:
-        """The problems whose ``level`` reads ``status`` (``"infeasible"``, ``"not settled"``, ...)."""
+    def problems(self, level: int, status: Status) -> list[int]:
+        """The problems whose ``level`` reads ``status`` (``"infeasible"``, ``"not settled"``, ...).
+
+        Raises:
+            ValueError: a status that is none of :data:`lexalm.status.Status`, or a level the problems do not have.
+        """
+        if status not in get_args(Status):
+            raise ValueError(f"status must be one of {get_args(Status)}, got {status!r}")
+        levels = len(self.reports[0].levels) if self.reports else 0
+        if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level < levels:
+            raise ValueError(f"level must be an int in [0, {levels}), got {level!r}")
         return [g for g, s in enumerate(self.statuses) if s[level] == status]
 
     def __str__(self) -> str:
@@ -73,7 +94,8 @@ class BatchReport:
         ]
         widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
         line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
-        method = self.reports[0].method if self.reports else "ALM"
+        methods = {r.method for r in self.reports}
+        method = methods.pop() if len(methods) == 1 else "ALM"
         i = sorted({r.outer_iteration for r in self.reports})
         title = f"Batch of {len(self.reports)} {method} problems at outer iteration {', '.join(map(str, i))}"
         return "\n".join([title, line(head), line(["-" * w for w in widths]), *map(line, rows)])
@@ -87,7 +109,8 @@ class Batch:
             base optimizer and parameters, all with the same block names and levels.
 
     Raises:
-        ValueError: no ALM, the same ALM or base optimizer twice, or problems whose blocks or levels differ.
+        ValueError: no ALM, the same ALM, base optimizer or parameter in two problems, or problems whose levels
+            hold other block names (cones, shapes and penalties may differ between problems).
         TypeError: something that is not an ALM.
 
     Example:
@@ -130,12 +153,13 @@ class Batch:
             for p in (p for grp in alm.optimizer.param_groups for p in grp["params"]):
                 if (h := owner.setdefault(id(p), g)) != g:
                     raise ValueError(f"problems {h} and {g} share parameters: the problems of a Batch are independent")
-        first = alms[0].levels
+        first = [sorted(level) for level in alms[0].levels]
         for g, alm in enumerate(alms[1:], 1):
-            if alm.levels != first:
-                raise ValueError(f"problem {g} has levels {alm.levels}, problem 0 has {first}: the problems of a "
-                                 "Batch have the same blocks at the same levels")  # fmt: skip
+            if [sorted(level) for level in alm.levels] != first:
+                raise ValueError(f"problem {g} has levels {alm.levels}, problem 0 has {alms[0].levels}: the problems "
+                                 "of a Batch have blocks of the same names at the same levels")  # fmt: skip
         self._alms = alms
+        self._names = {n for level in first for n in level}
 
     # ------------------------------------------------------------------ the problems
     def __len__(self) -> int:
@@ -158,11 +182,13 @@ class Batch:
         Args:
             objectives: Each problem's loss: a tensor of :math:`G` entries, or a sequence of :math:`G` scalars.
             residuals: Every block's residual for the whole batch: a tensor whose leading dim is :math:`G` (row
-                :math:`g` is problem :math:`g`'s full residual), or a sequence of :math:`G` residuals.
+                :math:`g` is problem :math:`g`'s full residual; a tensor is always read so), or a list of :math:`G`
+                residuals, one per problem (a problem's ``(values, index)`` pair, or a tensor of its own shape).
 
         Raises:
             ValueError: a count or leading dim that is not :math:`G`, naming the block; anything an ALM's
                 :meth:`~lexalm.HierarchicalALM.lagrangian` refuses, naming the problem.
+            KeyError: a block name that is unknown, or missing.
         """
         objs = self._split_objectives(objectives)
         parts = self._split(residuals)
@@ -175,12 +201,12 @@ class Batch:
     def step(self, closure: Callable[[int], Any] | None = None) -> list[Any] | None:
         """A step of every problem's base optimizer. With ``closure`` (as for LBFGS), ``closure(g)`` re-evaluates
         problem ``g``'s Lagrangian (zero its gradients, compute, ``backward``, return it), and the steps' losses are
-        returned, one per problem."""
+        returned, one per problem. An error names the problem."""
         if closure is None:
-            for alm in self._alms:
-                alm.step()
+            for g, alm in enumerate(self._alms):
+                _named(g, alm.step)
             return None
-        return [alm.step(lambda g=g: closure(g)) for g, alm in enumerate(self._alms)]
+        return [_named(g, partial(alm.step, partial(closure, g))) for g, alm in enumerate(self._alms)]
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         for alm in self._alms:
@@ -189,14 +215,21 @@ class Batch:
     def update_multipliers(self, residuals: Mapping[str, Any]) -> None:
         """Every problem's multiplier update (``residuals`` split as in :meth:`lagrangian`), as one step.
 
-        Every problem's residuals are validated before any is committed, and a commit that fails (a warning made
-        an error, say) takes back the commits before it: an error leaves every problem as it was.
+        Every problem's update is checked (values, shapes, penalties; a :class:`~lexalm.ScheduleWarning` made an
+        error too) before any is written: an error names the problem and leaves every problem as it was. Warnings
+        name their problem and are shown once every problem is written.
         """
         parts = self._split(residuals)
-        updates = [alm.outer_update() for alm in self._alms]
-        for g, (update, part) in enumerate(zip(updates, parts, strict=True)):
-            _named(g, partial(update.add, part))
-        _in_turn(self._alms, [u.commit for u in updates])
+        writes = []
+        for g, (alm, part) in enumerate(zip(self._alms, parts, strict=True)):
+            update = alm.outer_update()
+            with deferred_warnings(f"problem {g}: "):
+                _named(g, partial(update.add, part))
+                writes.append(_named(g, update.prepare))
+        with deferred_warnings():
+            for g, write in enumerate(writes):
+                with deferred_warnings(f"problem {g}: "):
+                    write()
 
     def report(self, residuals: Mapping[str, Any] | None = None) -> BatchReport:
         """Each problem's :meth:`~lexalm.HierarchicalALM.report` (``residuals`` split as in :meth:`lagrangian`)."""
@@ -209,13 +242,19 @@ class Batch:
         return {"problems": [alm.state_dict() for alm in self._alms]}
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        """Restore every problem's state; an error (a state dict of another batch size, or one a problem's ALM
-        refuses, naming the problem) leaves every problem as it was."""
+        """Restore every problem's state. Each problem's state dict is first loaded into a copy of its ALM (which
+        has no hooks), so that a state dict of another batch size, or one that a problem's ALM refuses (the error
+        names the problem), leaves every problem as it was; then into the ALMs, with their hooks."""
         saved = state_dict.get("problems") if isinstance(state_dict, Mapping) else None
-        if not isinstance(saved, Sequence) or len(saved) != len(self):
-            got = len(saved) if isinstance(saved, Sequence) else type(saved).__name__
-            raise ValueError(f"not the state dict of a Batch of {len(self)} problems ({got!r} 'problems')")
-        _in_turn(self._alms, [partial(a.load_state_dict, sd) for a, sd in zip(self._alms, saved, strict=True)])
+        if not isinstance(saved, Sequence) or isinstance(saved, (str, bytes)):
+            what = "a mapping without 'problems'" if isinstance(state_dict, Mapping) else type(state_dict).__name__
+            raise ValueError(f"not a Batch state dict ({{'problems': [one per problem]}}): got {what}")
+        if len(saved) != len(self):
+            raise ValueError(f"the state dict is of a Batch of {len(saved)} problems; this one has {len(self)}")
+        for g, (alm, state) in enumerate(zip(self._alms, saved, strict=True)):
+            _named(g, partial(copy.deepcopy(alm).load_state_dict, state))
+        for g, (alm, state) in enumerate(zip(self._alms, saved, strict=True)):
+            _named(g, partial(alm.load_state_dict, state))
 
     # ------------------------------------------------------------------ routing
     def _split_objectives(self, objectives: Tensor | Sequence[Tensor]) -> list[Tensor]:
@@ -231,9 +270,13 @@ class Batch:
         return objectives
 
     def _split(self, residuals: Mapping[str, Any]) -> list[dict[str, Any]]:
-        """Problem ``g``'s residuals: row ``g`` of each batched tensor, entry ``g`` of each sequence."""
+        """Problem ``g``'s residuals: row ``g`` of each batched tensor, entry ``g`` of each list."""
         if not isinstance(residuals, Mapping):
             raise TypeError(f"residuals must be a mapping of block name to residual, got {type(residuals).__name__}")
+        unknown, missing = sorted(set(residuals) - self._names), sorted(self._names - set(residuals))
+        if unknown or missing:
+            raise KeyError(f"the batch's residuals: unknown block(s) {unknown}, missing block(s) {missing}; the "
+                           f"blocks are {sorted(self._names)}")  # fmt: skip
         n, parts = len(self), [{} for _ in self._alms]
         for name, r in residuals.items():
             if isinstance(r, Tensor):
@@ -241,26 +284,16 @@ class Batch:
                     raise ValueError(f"block {name!r}: a batched residual's leading dim is the problem (want {n}), "
                                      f"got shape {tuple(r.shape)}")  # fmt: skip
                 rows: Sequence[Any] = r.unbind(0)
-            elif isinstance(r, Sequence) and not isinstance(r, (str, bytes)) and len(r) == n:
+            elif isinstance(r, list) and len(r) == n:
                 rows = r
             else:
-                got = f"{len(r)} entries" if isinstance(r, Sequence) else type(r).__name__
-                raise ValueError(f"block {name!r}: give a tensor of leading dim {n} or {n} residuals, got {got}")
+                got = f"a list of {len(r)}" if isinstance(r, list) else f"a {type(r).__name__}"
+                hint = " (one problem's (values, index) pair goes in a list of one per problem)" * isinstance(r, tuple)
+                raise ValueError(f"block {name!r}: give a tensor of leading dim {n} or a list of {n} residuals, "
+                                 f"got {got}{hint}")  # fmt: skip
             for part, row in zip(parts, rows, strict=True):
                 part[name] = row
         return parts
-
-
-def _in_turn(alms: Sequence[HierarchicalALM], calls: Sequence[Callable[[], Any]]) -> None:
-    """``calls[g]()`` for every problem in turn; where one raises, the problems before it get their state back."""
-    before = [alm.state_dict() for alm in alms]
-    for g, call in enumerate(calls):
-        try:
-            _named(g, call)
-        except BaseException:
-            for alm, state in zip(alms[:g], before, strict=False):
-                alm.load_state_dict(state)
-            raise
 
 
 def _named(g: int, call: Callable[[], Any]) -> Any:

@@ -83,14 +83,15 @@ class OuterUpdate:
         blocks: Mapping[str, ConstraintBlock],
         parse: Callable[[Mapping[str, Residual]], dict[str, Rows]],
         evaluate: Callable[[str, Rows], ChunkResult],
-        commit: Callable[[Staged], None],
+        prepare: Callable[[Staged], Callable[[], None]],
         defer_dense: bool = False,
         version: Callable[[], object] = lambda: None,
     ) -> None:
-        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation and commit, and
+        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation and ``prepare`` (the
+        checks of a commit, which return its writes), and
         ``version``: what identifies the ALM's state (it changes with every commit and load)."""
         self._blocks = blocks
-        self._parse, self._evaluate, self._commit = parse, evaluate, commit
+        self._parse, self._evaluate, self._prepare = parse, evaluate, prepare
         self._version, self._began = version, version()
         self._defer_dense = defer_dense  # dense residuals wait for their average over the ranks
         self._open = True
@@ -142,11 +143,16 @@ class OuterUpdate:
 
     def commit(self) -> None:
         """Commit every staged chunk as one outer iteration (see :meth:`HierarchicalALM.outer_update`)."""
+        self.prepare()()
+
+    def prepare(self) -> Callable[[], None]:
+        """Every check of :meth:`commit`, nothing written; closes the update and returns its writes (which raise
+        nothing: :class:`lexalm.Batch` checks all its problems' updates, then writes them all)."""
         if not self._open:
             raise RuntimeError("this outer update is closed")
         self._open = False
         self._check_current()
-        self._commit(self._staged)
+        return self._prepare(self._staged)
 
     def _check_current(self) -> None:
         if self._version() is not self._began:

@@ -7,12 +7,13 @@ what separate runs do, whatever the other problems in it do.
 from __future__ import annotations
 
 import copy
+import warnings
 
 import pytest
 import torch
 from problems import Block, Case, errors, ik_case, newton_solve, reached, run_staged
 
-from lexalm import Batch, BatchReport, ConstraintBlock, HierarchicalALM, StagedALM, cones
+from lexalm import Batch, BatchReport, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
 
 F64 = torch.float64
 
@@ -151,22 +152,75 @@ def test_bad_residuals_name_the_block_or_problem_and_change_nothing():
         batch.update_multipliers(bad)
     with pytest.raises(ValueError, match=r"objectives: need one loss per problem \(3\), got 2"):
         batch.lagrangian([torch.tensor(0.0)] * 2, case7_residuals(X))
-    with pytest.raises(KeyError, match=r"problem 0: .*missing block"):
+    with pytest.raises(KeyError, match=r"the batch's residuals: unknown block\(s\) \[\], missing block\(s\) \['low'\]"):
         batch.update_multipliers({"high": case7_residuals(X)["high"]})
+    pair = (torch.zeros(1, 2), torch.tensor([0]))  # one problem's rows by index, not a list of one per problem
+    with pytest.raises(ValueError, match=r"block 'low': .*a list of 3 residuals, got a tuple \(one problem's"):
+        batch.update_multipliers({"high": case7_residuals(X)["high"], "low": pair})
+    with pytest.raises(ValueError, match=r"block 'low': .*got a str$"):
+        batch.update_multipliers({"high": case7_residuals(X)["high"], "low": "abc"})
     assert same(tables(batch), before)
 
 
-def test_a_failed_commit_takes_the_earlier_problems_back(monkeypatch):
-    xs, batch = small_batch()
-    before = tables(batch)
+def undeclared(overflow=False):
+    """An ALM whose block shapes come from its first residuals (the row factors settle then); with ``overflow`` the
+    top level's penalty overflows float32 at the first update."""
+    x = torch.zeros(3, requires_grad=True)
+    return HierarchicalALM(torch.optim.SGD([x], lr=0.01), [
+        ConstraintBlock("a", cones.Nonpositive(), priority=0,
+                        penalty=schedules.Geometric(1e38, 10.0) if overflow else None),
+        ConstraintBlock("b", cones.Nonpositive(), priority=1)], check_schedules=False)  # fmt: skip
 
-    def fail(staged):
-        raise RuntimeError("disk full")
 
-    monkeypatch.setattr(batch[2], "_commit", fail)
-    with pytest.raises(RuntimeError, match="problem 2: disk full"):
-        batch.update_multipliers(case7_residuals(torch.stack(xs).detach() + 2))
-    assert same(tables(batch), before)
+def test_a_commit_refused_by_one_problem_writes_no_problem():
+    """Problem 2's penalty overflows at the update: every problem is checked before any is written, so problems 0 and
+    1 keep their counters, empty tables and unsettled row factors (before: they were committed, and taking them
+    back failed on their shapes, hiding the error)."""
+    batch = Batch([undeclared(), undeclared(), undeclared(overflow=True)])
+    with pytest.raises(ValueError, match=r"^problem 2: .*'a'.*penalty"):
+        batch.update_multipliers({"a": torch.ones(3, 1), "b": torch.ones(3, 4)})
+    assert [a.outer_iteration for a in batch] == [0, 0, 0]
+    for alm in batch:
+        assert alm._reference is None and alm.penalty("b") == 5.0  # the default, no row factor yet
+        with pytest.raises(RuntimeError, match="shape is not known yet"):
+            alm.multipliers("b")
+    batch = Batch([undeclared(), undeclared()])  # and the same update goes through without the overflow
+    batch.update_multipliers({"a": torch.ones(2, 1), "b": torch.ones(2, 4)})
+    assert [a.outer_iteration for a in batch] == [1, 1] and batch[1].multipliers("b").shape == (4,)
+
+
+def test_warnings_made_errors_come_after_every_problem_is_written():
+    """StagedALM warns at an update without gradients; under an "error" filter the warning (naming its problem) is
+    raised only once every problem's update is written, and that state is the one a run without the filter has
+    (before: the first problem was left half-updated, its counter advanced, the others not)."""
+
+    def staged_batch():
+        xs = [torch.zeros(3, requires_grad=True) for _ in range(2)]
+        return xs, Batch([StagedALM(torch.optim.SGD([x], lr=0.1), [
+            ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,)),
+            ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,))]) for x in xs])  # fmt: skip
+
+    xs, batch = staged_batch()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(RuntimeWarning, match=r"^problem 0: StagedALM: the parameters have no gradients"):
+            batch.update_multipliers(case7_residuals(torch.stack(xs).detach() + 1))
+    twins, quiet = staged_batch()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        quiet.update_multipliers(case7_residuals(torch.stack(twins).detach() + 1))
+    for a, b in zip(batch, quiet, strict=True):
+        assert a.outer_iteration == b.outer_iteration == 1
+        assert a._progress.warned == b._progress.warned == {"gradients"}
+        assert torch.equal(a.multipliers("high"), b.multipliers("high"))
+    # one StagedALM alone: the same (its update is written whole before the warning is raised)
+    x = torch.zeros(3, requires_grad=True)
+    alone = StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("high", cones.Nonnegative(), shape=(1,))])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(RuntimeWarning, match="no gradients"):
+            alone.update_multipliers({"high": torch.ones(1)})
+    assert alone.outer_iteration == 1 and alone._progress.warned == {"gradients"}
 
 
 def test_construction_refuses_shared_state_and_mismatched_problems():
@@ -200,8 +254,10 @@ def test_state_dict_round_trip_and_a_refused_load_changes_nothing():
     again.load_state_dict(saved)
     assert same(tables(again), tables(batch))
     before = tables(again)
-    with pytest.raises(ValueError, match="not the state dict of a Batch of 3 problems"):
+    with pytest.raises(ValueError, match="the state dict is of a Batch of 2 problems; this one has 3"):
         again.load_state_dict({"problems": saved["problems"][:2]})
+    with pytest.raises(ValueError, match=r"not a Batch state dict .*got a mapping without 'problems'"):
+        again.load_state_dict(saved["problems"][0])
     wrong = copy.deepcopy(saved)
     wrong["problems"][1]["multipliers"]["low"] = torch.ones(5)
     with pytest.raises(ValueError, match=r"^problem 1: "):
@@ -249,3 +305,18 @@ def test_lbfgs_closures_get_their_problem():
             alm.step(alone_closure)
             alm.update_multipliers({k: v[0] for k, v in case7_residuals(x.detach()[None]).items()})
         assert torch.equal(x.detach(), xs[g].detach())
+
+
+def test_a_refused_load_leaves_a_fresh_batch_fresh():
+    """Problem 1 of the state dict is refused: problem 0, whose shapes were not known, must not keep the shapes and
+    row factors of its own (accepted) entry (before: it did, and then refused its own residuals)."""
+    trained = Batch([undeclared(), undeclared()])
+    trained.update_multipliers({"a": torch.ones(2, 6), "b": torch.ones(2, 4)})
+    saved = copy.deepcopy(trained.state_dict())
+    saved["problems"][1]["multipliers"]["b"] = torch.ones(4)  # the wrong sign (λ <= 0 here): refused
+    fresh = Batch([undeclared(), undeclared()])
+    with pytest.raises(ValueError, match=r"^problem 1: "):
+        fresh.load_state_dict(saved)
+    assert [a.outer_iteration for a in fresh] == [0, 0] and all(a._reference is None for a in fresh)
+    fresh.update_multipliers({"a": torch.ones(2, 2), "b": torch.ones(2, 3)})  # its own shapes still go
+    assert fresh[0].multipliers("a").shape == (2,)
