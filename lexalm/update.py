@@ -146,13 +146,20 @@ class OuterUpdate:
         self.prepare()()
 
     def prepare(self) -> Callable[[], None]:
-        """Every check of :meth:`commit`, nothing written; closes the update and returns its writes (which raise
-        nothing: :class:`lexalm.Batch` checks all its problems' updates, then writes them all)."""
+        """Every check of :meth:`commit`, nothing written; closes the update and returns its writes, which raise only
+        where the ALM changed in between (:class:`lexalm.Batch` checks all its problems' updates, then writes them
+        all)."""
         if not self._open:
             raise RuntimeError("this outer update is closed")
         self._open = False
         self._check_current()
-        return self._prepare(self._staged)
+        write = self._prepare(self._staged)
+
+        def checked() -> None:
+            self._check_current()
+            write()
+
+        return checked
 
     def _check_current(self) -> None:
         if self._version() is not self._began:

@@ -406,6 +406,22 @@ def test_an_outer_update_left_open_across_another_update_or_a_load_is_refused():
         u.add(r)
         u.commit()
     assert alm.outer_iteration == 2
+    u = alm.outer_update()  # prepared (checked), then another update commits before its writes run
+    u.add(r)
+    write = u.prepare()
+    before = alm.multipliers("low").clone()
+    alm.update_multipliers(residuals(x.detach() + 1))
+    after = alm.multipliers("low").clone()
+    with pytest.raises(RuntimeError, match="changed since this outer update began"):
+        write()
+    assert alm.outer_iteration == 3 and torch.equal(alm.multipliers("low"), after) and not torch.equal(after, before)
+    u = alm.outer_update()  # and writes run once
+    u.add(r)
+    write = u.prepare()
+    write()
+    with pytest.raises(RuntimeError, match="changed"):
+        write()
+    assert alm.outer_iteration == 4
 
 
 def test_malformed_stage_ends_are_refused_before_anything_is_written():
