@@ -71,8 +71,11 @@ def test_ik_batch_of_20_matches_the_single_runs_and_a_hard_problem_holds_back_no
 @pytest.mark.convergence
 def test_as_one_problem_of_stacked_rows_a_hard_problem_holds_back_every_other():
     """What a user had before a Batch: four IK stacks (seed 11 among them) as one problem of stacked rows and
-    concatenated parameters share one stage index, and the last stage (the objective's) had not begun after 30
-    outer iterations, where in a batch the other three begin theirs by outer iteration 16."""
+    concatenated parameters share one stage index and one status per level. The last stage (the objective's) had
+    not begun after 30 outer iterations, where in a batch the other three begin theirs by outer iteration 16, and
+    the posture level reads "not settled" for all four: the report cannot say that three of them are infeasible
+    there and which one is not settled. (The three easy problems' iterates are at their answers all the same: their
+    posture level fixes them.)"""
     cases = [ik_case(s) for s in (3, 11, 5, 8)]
 
     def stacked_fn(k):
@@ -82,7 +85,7 @@ def test_as_one_problem_of_stacked_rows_a_hard_problem_holds_back_every_other():
                    [Block(b.level, b.cone, stacked_fn(k), (4 * b.shape[0],)) for k, b in enumerate(cases[0].blocks)],
                    [v for c in cases for v in c.answer], [])  # fmt: skip
     alm, _ = run_staged(stacked, 30)
-    assert alm.stage < 3
+    assert alm.stage == 2 and alm.report().levels[2].status == "not settled"
 
 
 def adam_problems(targets):
