@@ -7,7 +7,7 @@ lexicographic closest-feasible problem.
 
 from . import cones, functional, schedules
 from .alm import HierarchicalALM
-from .batch import Batch, BatchReport
+from .batch import Batch, BatchReport, BatchUpdate
 from .block import ConstraintBlock
 from .report import BlockReport, LevelReport, Report
 from .schedules import ScheduleWarning
@@ -19,6 +19,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Batch",
     "BatchReport",
+    "BatchUpdate",
     "BlockReport",
     "ConstraintBlock",
     "HierarchicalALM",

@@ -48,7 +48,7 @@ from .alm import HierarchicalALM
 from .report import Report
 from .status import Status
 
-__all__ = ["Batch", "BatchReport"]
+__all__ = ["Batch", "BatchReport", "BatchUpdate"]
 
 
 @dataclass(frozen=True)
@@ -213,23 +213,22 @@ class Batch:
             alm.zero_grad(set_to_none=set_to_none)
 
     def update_multipliers(self, residuals: Mapping[str, Any]) -> None:
-        """Every problem's multiplier update (``residuals`` split as in :meth:`lagrangian`), as one step.
+        """Every problem's multiplier update (``residuals`` split as in :meth:`lagrangian`), as one step: a
+        :meth:`outer_update` of one chunk."""
+        with self.outer_update() as update:
+            update.add(residuals)
 
-        Every problem's update is checked (values, shapes, penalties; a :class:`~lexalm.ScheduleWarning` made an
-        error too) before any is written: an error names the problem and leaves every problem as it was. Warnings
-        name their problem and are shown once every problem is written.
+    def outer_update(self) -> BatchUpdate:
+        """A chunked outer update of every problem: ``with batch.outer_update() as u: u.add({...}); ...``.
+
+        A chunk (residuals split as in :meth:`lagrangian`; some blocks only, as for
+        :meth:`HierarchicalALM.outer_update <lexalm.HierarchicalALM.outer_update>`) is checked for every problem as
+        it is added; on leaving the ``with`` block, every problem's update is checked (values, shapes, penalties, a
+        :class:`~lexalm.ScheduleWarning` made an error too) before any is written. An error names the problem and
+        leaves every problem as it was (a chunk that fails closes the update: start another). Warnings name their
+        problem and are shown once every problem is written.
         """
-        parts = self._split(residuals)
-        writes = []
-        for g, (alm, part) in enumerate(zip(self._alms, parts, strict=True)):
-            update = alm.outer_update()
-            with deferred_warnings(f"problem {g}: "):
-                _named(g, partial(update.add, part))
-                writes.append(_named(g, update.prepare))
-        with deferred_warnings():
-            for g, write in enumerate(writes):
-                with deferred_warnings(f"problem {g}: "):
-                    write()
+        return BatchUpdate([alm.outer_update() for alm in self._alms], self._split, self._names)
 
     def report(self, residuals: Mapping[str, Any] | None = None) -> BatchReport:
         """Each problem's :meth:`~lexalm.HierarchicalALM.report` (``residuals`` split as in :meth:`lagrangian`)."""
@@ -269,11 +268,13 @@ class Batch:
             raise ValueError(f"objectives: need one loss per problem ({n}), got {len(objectives)}")
         return objectives
 
-    def _split(self, residuals: Mapping[str, Any]) -> list[dict[str, Any]]:
-        """Problem ``g``'s residuals: row ``g`` of each batched tensor, entry ``g`` of each list."""
+    def _split(self, residuals: Mapping[str, Any], every: bool = True) -> list[dict[str, Any]]:
+        """Problem ``g``'s residuals: row ``g`` of each batched tensor, entry ``g`` of each list (of every block, or
+        with ``every=False`` of some)."""
         if not isinstance(residuals, Mapping):
             raise TypeError(f"residuals must be a mapping of block name to residual, got {type(residuals).__name__}")
-        unknown, missing = sorted(set(residuals) - self._names), sorted(self._names - set(residuals))
+        unknown = sorted(set(residuals) - self._names)
+        missing = sorted(self._names - set(residuals)) if every else []
         if unknown or missing:
             raise KeyError(f"the batch's residuals: unknown block(s) {unknown}, missing block(s) {missing}; the "
                            f"blocks are {sorted(self._names)}")  # fmt: skip
@@ -294,6 +295,54 @@ class Batch:
             for part, row in zip(parts, rows, strict=True):
                 part[name] = row
         return parts
+
+
+class BatchUpdate:
+    """A chunked outer update of every problem of a :class:`Batch` (see :meth:`Batch.outer_update`)."""
+
+    def __init__(self, updates: Sequence[Any], split: Callable[..., list[dict[str, Any]]], names: set[str]) -> None:
+        self._updates, self._split, self._names = list(updates), split, names
+        self._given: set[str] = set()
+        self._open = True
+
+    def add(self, residuals: Mapping[str, Any]) -> None:
+        """Check and stage one chunk for every problem; an error closes the update (nothing is written)."""
+        if not self._open:
+            raise RuntimeError("this batch outer update is closed; start another with batch.outer_update()")
+        try:
+            parts = self._split(residuals, every=False)
+            for g, (update, part) in enumerate(zip(self._updates, parts, strict=True)):
+                with deferred_warnings(f"problem {g}: "):
+                    _named(g, partial(update.add, part))
+            self._given |= set(residuals)
+        except BaseException:
+            self._open = False  # the problems before the failing one have the chunk staged: none may commit it
+            raise
+
+    def commit(self) -> None:
+        """Check every problem's update, then write them all (see :meth:`Batch.outer_update`)."""
+        if not self._open:
+            raise RuntimeError("this batch outer update is closed")
+        self._open = False
+        missing = sorted(self._names - self._given)
+        if missing:
+            raise KeyError(f"the batch's outer update: block(s) {missing} never given; nothing was written")
+        writes = []
+        for g, update in enumerate(self._updates):
+            with deferred_warnings(f"problem {g}: "):
+                writes.append(_named(g, update.prepare))
+        with deferred_warnings():
+            for g, write in enumerate(writes):
+                with deferred_warnings(f"problem {g}: "):
+                    write()
+
+    def __enter__(self) -> BatchUpdate:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None and self._open:
+            self.commit()
+        self._open = False
 
 
 def _named(g: int, call: Callable[[], Any]) -> Any:

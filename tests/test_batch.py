@@ -134,12 +134,9 @@ def small_batch():
     return xs, batch
 
 
-def tables(batch):
-    return [(a.outer_iteration, a.multipliers("high").clone(), a.multipliers("low").clone()) for a in batch]
-
-
-def same(a, b):
-    return all(i == j and torch.equal(h, k) and torch.equal(l, m) for (i, h, l), (j, k, m) in zip(a, b, strict=True))
+def tables(batch, names=("high", "low")):
+    """Each problem's counter and multipliers (as lists: compared with ==)."""
+    return [(a.outer_iteration, *(a.multipliers(n).tolist() for n in names)) for a in batch]
 
 
 def test_bad_residuals_name_the_block_or_problem_and_change_nothing():
@@ -155,14 +152,16 @@ def test_bad_residuals_name_the_block_or_problem_and_change_nothing():
         batch.update_multipliers(bad)
     with pytest.raises(ValueError, match=r"objectives: need one loss per problem \(3\), got 2"):
         batch.lagrangian([torch.tensor(0.0)] * 2, case7_residuals(X))
-    with pytest.raises(KeyError, match=r"the batch's residuals: unknown block\(s\) \[\], missing block\(s\) \['low'\]"):
+    with pytest.raises(KeyError, match=r"the batch's outer update: block\(s\) \['low'\] never given"):
         batch.update_multipliers({"high": case7_residuals(X)["high"]})
+    with pytest.raises(KeyError, match=r"batch's residuals: unknown block\(s\) \['lo'\], missing block\(s\) \['low'\]"):
+        batch.lagrangian(torch.zeros(3), {"high": case7_residuals(X)["high"], "lo": case7_residuals(X)["low"]})
     pair = (torch.zeros(1, 2), torch.tensor([0]))  # one problem's rows by index, not a list of one per problem
     with pytest.raises(ValueError, match=r"block 'low': .*a list of 3 residuals, got a tuple \(one problem's"):
         batch.update_multipliers({"high": case7_residuals(X)["high"], "low": pair})
     with pytest.raises(ValueError, match=r"block 'low': .*got a str$"):
         batch.update_multipliers({"high": case7_residuals(X)["high"], "low": "abc"})
-    assert same(tables(batch), before)
+    assert tables(batch) == before
 
 
 def undeclared(overflow=False):
@@ -255,7 +254,7 @@ def test_state_dict_round_trip_and_a_refused_load_changes_nothing():
     _, fresh = adam_problems([0, 1, 2])
     again = Batch(fresh)
     again.load_state_dict(saved)
-    assert same(tables(again), tables(batch))
+    assert tables(again) == tables(batch)
     before = tables(again)
     with pytest.raises(ValueError, match="the state dict is of a Batch of 2 problems; this one has 3"):
         again.load_state_dict({"problems": saved["problems"][:2]})
@@ -265,9 +264,9 @@ def test_state_dict_round_trip_and_a_refused_load_changes_nothing():
     wrong["problems"][1]["multipliers"]["low"] = torch.ones(5)
     with pytest.raises(ValueError, match=r"^problem 1: "):
         again.load_state_dict(wrong)
-    assert same(tables(again), before)
+    assert tables(again) == before
     twin = copy.deepcopy(batch)
-    assert same(tables(twin), tables(batch)) and twin[0] is not batch[0]
+    assert tables(twin) == tables(batch) and twin[0] is not batch[0]
 
 
 def test_lbfgs_closures_get_their_problem():
@@ -323,3 +322,41 @@ def test_a_refused_load_leaves_a_fresh_batch_fresh():
     assert [a.outer_iteration for a in fresh] == [0, 0] and all(a._reference is None for a in fresh)
     fresh.update_multipliers({"a": torch.ones(2, 2), "b": torch.ones(2, 3)})  # its own shapes still go
     assert fresh[0].multipliers("a").shape == (2,)
+
+
+def test_a_chunked_batch_update_is_the_problems_chunked_updates_and_a_bad_chunk_writes_nothing():
+    """Rows by index in two chunks (a list of per-problem (values, index) pairs, some blocks per chunk): the same
+    multipliers as each problem's own chunked update; a chunk that fails for one problem closes the update, and
+    nothing is written for any problem (the chunk was staged for the problems before it)."""
+
+    def alm_of(x):
+        return HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+            ConstraintBlock("rows", cones.Nonpositive(), priority=0, shape=(4,), reduction="sum", penalty=2.0),
+            ConstraintBlock("eq", cones.Zero(), priority=1, shape=(1,), reduction="sum", penalty=1.0)],
+            check_schedules=False)  # fmt: skip
+
+    values = torch.tensor([[1.0, -2.0, 3.0, 0.5], [0.0, 4.0, -1.0, 2.0]])
+    first, second = torch.tensor([0, 2]), torch.tensor([3, 1])
+    batch = Batch([alm_of(torch.zeros(1, requires_grad=True)) for _ in range(2)])
+    with batch.outer_update() as u:
+        u.add({"rows": [(v[first], first) for v in values]})
+        u.add({"rows": [(v[second], second) for v in values], "eq": torch.tensor([[0.5], [-0.5]])})
+    for g in range(2):
+        alone = alm_of(torch.zeros(1, requires_grad=True))
+        with alone.outer_update() as v:
+            v.add({"rows": (values[g][first], first)})
+            v.add({"rows": (values[g][second], second), "eq": torch.tensor([0.5, -0.5])[g : g + 1]})
+        assert torch.equal(alone.multipliers("rows"), batch[g].multipliers("rows"))
+        # by hand: from λ = 0, λ⁺ = −γ max(c, 0) on x <= 0 rows
+        assert torch.equal(alone.multipliers("rows"), -2.0 * values[g].clamp(min=0))
+    before = tables(batch, ("rows", "eq"))
+    u = batch.outer_update()
+    u.add({"rows": [(v[first], first) for v in values]})
+    bad = [(values[0][second], second), (torch.tensor([float("nan"), 1.0]), second)]
+    with pytest.raises(ValueError, match=r"^problem 1: "):
+        u.add({"rows": bad, "eq": torch.zeros(2, 1)})
+    with pytest.raises(RuntimeError, match="batch outer update is closed"):
+        u.add({"rows": [(v[second], second) for v in values], "eq": torch.zeros(2, 1)})
+    with pytest.raises(RuntimeError, match="closed"):
+        u.commit()
+    assert tables(batch, ("rows", "eq")) == before
