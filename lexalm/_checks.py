@@ -1,5 +1,5 @@
-"""Argument checks shared by the package: one place for "a positive finite number", "a non-negative int"; and where
-a warning is shown (the caller's line; after a group of writes)."""
+"""Argument checks shared by the package: one place for "a positive finite number", "a non-negative int"; and the
+caller's line for a warning."""
 
 from __future__ import annotations
 
@@ -7,13 +7,10 @@ import math
 import numbers
 import os
 import sys
-import warnings
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 from torch import Tensor
 
-__all__ = ["caller_level", "deferred_warnings", "finite_real", "nonnegative_int", "positive_finite", "positive_int"]
+__all__ = ["caller_level", "finite_real", "nonnegative_int", "positive_finite", "positive_int"]
 
 _PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
@@ -78,18 +75,3 @@ def caller_level() -> int:
     while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE):
         frame, level = frame.f_back, level + 1
     return level
-
-
-@contextmanager
-def deferred_warnings(prefix: str = "") -> Iterator[None]:
-    """Warnings given inside the block are shown (or raised, under an ``"error"`` filter) when it ends, each with
-    ``prefix`` before its message: a warning made an error then interrupts none of the block's writes."""
-    caught: list[warnings.WarningMessage] = []
-    try:
-        with warnings.catch_warnings(record=True) as caught:  # type: ignore[assignment]
-            warnings.simplefilter("always")
-            yield
-    finally:
-        for w in caught:
-            message = type(w.message)(prefix + str(w.message)) if prefix else w.message
-            warnings.warn_explicit(message, w.category, w.filename, w.lineno, source=w.source)

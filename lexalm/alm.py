@@ -38,7 +38,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import caller_level, deferred_warnings, nonnegative_int, positive_finite
+from ._checks import caller_level, nonnegative_int, positive_finite
 from .block import ConstraintBlock
 from .checkpoint import FORMAT_VERSION, block_record, dump_history, load_history, mismatches, upgrade
 from .distributed import sync_for
@@ -48,7 +48,7 @@ from .residuals import Residual, Rows, check_values, parse, table_shape
 from .schedules import Scaled, Schedule, ScheduleWarning, check_hierarchy, default_schedules, penalty_at
 from .state import OuterState, Penalties
 from .status import VERDICTS, Limit, Point, Status, decide, keep, stands
-from .update import ChunkResult, OuterUpdate, Staged
+from .update import ChunkResult, Note, OuterUpdate, Staged
 from .weights import inversions, level_factors, level_rates, reference_rows, table_rows, term_scale
 
 __all__ = ["HierarchicalALM"]
@@ -411,11 +411,20 @@ class HierarchicalALM(Optimizer):
         outer iteration; multipliers that are not finite or not in :math:`-\mathcal K^\circ`. Format 1 still
         loads. Load pre and post hooks run as on a torch optimizer.
         """
+        self._prepare_load(state_dict)()
+
+    def _prepare_load(self, state_dict: Mapping[str, Any]) -> Callable[[], None]:
+        """The load's pre-hooks and every check, nothing written; returns the writes, then the post-hooks."""
         for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
             state_dict = pre_hook(self, state_dict) or state_dict
-        self._load(state_dict)
-        for post_hook in self._optimizer_load_state_dict_post_hooks.values():
-            post_hook(self)
+        write = self._loader(state_dict)
+
+        def load() -> None:
+            write()
+            for post_hook in self._optimizer_load_state_dict_post_hooks.values():
+                post_hook(self)
+
+        return load
 
     def _records(self, i: int, schedules: Mapping[str, Schedule] | None = None) -> dict[str, dict[str, Any]]:
         """What a checkpoint at outer iteration ``i`` says of each block (:func:`lexalm.checkpoint.block_record`)."""
@@ -438,7 +447,8 @@ class HierarchicalALM(Optimizer):
             "verdicts": list(self._state.verdicts),
         }
 
-    def _load(self, state_dict: Mapping[str, Any]) -> None:
+    def _loader(self, state_dict: Mapping[str, Any]) -> Callable[[], None]:
+        """Every check of a state dict (nothing written if one fails); returns the writes."""
         cls = type(self).__name__
         if not isinstance(state_dict, Mapping) or "format_version" not in state_dict:
             raise ValueError(f"not a {cls} state dict (no 'format_version')")
@@ -501,13 +511,18 @@ class HierarchicalALM(Optimizer):
                 or any(v not in ("", *VERDICTS) for v in verdicts)):  # fmt: skip
             raise ValueError(f"state dict 'verdicts' must give one of '', {VERDICTS} per level, got {verdicts!r:.120}")
         penalties = self._penalties_at(i, settled.schedules if settled else None)
+        _check_optimizer_groups(self.optimizer, state["optimizer"])  # what torch's load would refuse, before it
         _warn(settled)  # before the writes: an error changes nothing
-        self.optimizer.load_state_dict(state["optimizer"])  # validates before it writes
-        self._settle(settled)
-        for n, checked in tables.items():
-            self._tables[n].load(checked)
-        self._state = OuterState(i, figures, history, tuple(verdicts))
-        self._penalties.set(self._in_force(penalties))
+
+        def write() -> None:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self._settle(settled)
+            for n, checked in tables.items():
+                self._tables[n].load(checked)
+            self._state = OuterState(i, figures, history, tuple(verdicts))
+            self._penalties.set(self._in_force(penalties))
+
+        return write
 
     # ------------------------------------------------------------------ the variant's hooks
     def _objective_term(self, objective: Tensor) -> Tensor:
@@ -531,13 +546,16 @@ class HierarchicalALM(Optimizer):
             stats = RowStats.of(block.cone.displacement(c), F.shift_estimate(c, lam, gamma, block.cone))
         return ChunkResult(rows.index, new, stats)
 
-    def _advance(self, results: Mapping[str, list[ChunkResult]]) -> None:
-        """Called once an outer update is committed (``i`` already advanced), with its chunks; a variant's state."""
+    def _advance(self, results: Mapping[str, list[ChunkResult]]) -> list[Note]:
+        """Called once an outer update is written (``i`` already advanced), with its chunks: a variant's state.
+        Returns the warnings to give once the update is written (so that a warning made an error interrupts no
+        write)."""
+        return []
 
     # ------------------------------------------------------------------ internals
-    def _prepare(self, staged: Staged) -> Callable[[], None]:
+    def _prepare(self, staged: Staged) -> Callable[[], list[Note]]:
         """Every check of an outer update (nothing is written if one fails); returns the writes: tables, state,
-        penalties, then the variant's :meth:`_advance` (warnings it gives come after all of its writes).
+        penalties, then the variant's :meth:`_advance`, which return the warnings to give after them.
 
         Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
         blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
@@ -545,6 +563,7 @@ class HierarchicalALM(Optimizer):
         missing = [n for n in self._blocks if n not in staged.names()]
         if missing:
             raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
+        self._check_shapes(staged)
         shapes = {n: t.shape or staged.shapes.get(n) for n, t in self._tables.items()}
         settled = self._settled(shapes) if self._reference is None else None  # (applied with the writes below)
         penalties = self._penalties_at(self.outer_iteration + 1, settled.schedules if settled else None)
@@ -570,7 +589,8 @@ class HierarchicalALM(Optimizer):
         state = self._next_state(figures, staged.shapes)
         _warn(settled)  # before the writes: an error changes nothing
 
-        def write() -> None:  # everything is checked
+        def write() -> list[Note]:  # everything is checked (the shapes again: a lagrangian may have set one since)
+            self._check_shapes(staged)
             self._settle(settled)
             for name, chunks in results.items():
                 table = self._tables[name]
@@ -582,10 +602,20 @@ class HierarchicalALM(Optimizer):
                         table.write(chunk.index, chunk.multipliers)
             self._state = state
             self._penalties.set(self._in_force(penalties))
-            with deferred_warnings():  # a warning made an error interrupts no write
-                self._advance(results)
+            return self._advance(results)
 
         return write
+
+    def _check_shapes(self, staged: Staged) -> None:
+        """The update's residuals have the shapes the tables have (a first :meth:`lagrangian` may have set one since
+        the update began)."""
+        for name, shape in staged.shapes.items():
+            known = self._tables[name].shape
+            if known is not None and tuple(shape) != known:
+                raise ValueError(
+                    f"block {name!r}: this outer update's residual has shape {tuple(shape)}, the block's is {known} "
+                    "(set by a residual given since the update began); nothing was written"
+                )
 
     def _next_state(self, figures: Mapping[str, RowStats], shapes: Mapping[str, tuple[int, ...]]) -> OuterState:
         """The state after an update with ``figures``: the counter advanced, each level's history extended."""
@@ -707,6 +737,17 @@ class HierarchicalALM(Optimizer):
             checked[n] = table.check(lam, "initial multipliers", check_sign=True)
         for n, value in checked.items():
             self._tables[n].load(value)
+
+
+def _check_optimizer_groups(optimizer: Optimizer, saved: Mapping[str, Any]) -> None:
+    """The checks of :meth:`torch.optim.Optimizer.load_state_dict` on the parameter groups, made before any write."""
+    groups = saved.get("param_groups")
+    ours = [len(g["params"]) for g in optimizer.param_groups]
+    theirs = [len(g.get("params", ())) for g in groups] if isinstance(groups, list) and all(
+        isinstance(g, Mapping) for g in groups) else None  # fmt: skip
+    if theirs != ours:
+        raise ValueError(f"state dict 'optimizer' has parameter groups of {theirs} parameters, this optimizer's have "
+                         f"{ours}")  # fmt: skip
 
 
 def _own(block: ConstraintBlock) -> F.Reduction:

@@ -35,7 +35,7 @@ the user's to keep apart).
 
 from __future__ import annotations
 
-import copy
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -43,7 +43,7 @@ from typing import Any, get_args
 
 from torch import Tensor
 
-from ._checks import deferred_warnings
+from ._checks import caller_level
 from .alm import HierarchicalALM
 from .report import Report
 from .status import Status
@@ -225,8 +225,9 @@ class Batch:
         :meth:`HierarchicalALM.outer_update <lexalm.HierarchicalALM.outer_update>`) is checked for every problem as
         it is added; on leaving the ``with`` block, every problem's update is checked (values, shapes, penalties, a
         :class:`~lexalm.ScheduleWarning` made an error too) before any is written. An error names the problem and
-        leaves every problem as it was (a chunk that fails closes the update: start another). Warnings name their
-        problem and are shown once every problem is written.
+        leaves every problem as it was (a chunk that one problem refuses after others staged it closes the update:
+        start another). Warnings come once every problem is written, each once, naming the problems that give it
+        ("... (problems 0-2 of the batch)"); a :class:`~lexalm.ScheduleWarning` comes with the checks.
         """
         return BatchUpdate([alm.outer_update() for alm in self._alms], self._split, self._names)
 
@@ -241,19 +242,19 @@ class Batch:
         return {"problems": [alm.state_dict() for alm in self._alms]}
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        """Restore every problem's state. Each problem's state dict is first loaded into a copy of its ALM (which
-        has no hooks), so that a state dict of another batch size, or one that a problem's ALM refuses (the error
-        names the problem), leaves every problem as it was; then into the ALMs, with their hooks."""
+        """Restore every problem's state: each problem's load pre-hooks and checks first, then every problem's
+        writes and post-hooks. A state dict of another batch size, or one that a pre-hook or a problem's checks
+        refuse (the error names the problem), leaves every problem as it was."""
         saved = state_dict.get("problems") if isinstance(state_dict, Mapping) else None
         if not isinstance(saved, Sequence) or isinstance(saved, (str, bytes)):
             what = "a mapping without 'problems'" if isinstance(state_dict, Mapping) else type(state_dict).__name__
             raise ValueError(f"not a Batch state dict ({{'problems': [one per problem]}}): got {what}")
         if len(saved) != len(self):
             raise ValueError(f"the state dict is of a Batch of {len(saved)} problems; this one has {len(self)}")
-        for g, (alm, state) in enumerate(zip(self._alms, saved, strict=True)):
-            _named(g, partial(copy.deepcopy(alm).load_state_dict, state))
-        for g, (alm, state) in enumerate(zip(self._alms, saved, strict=True)):
-            _named(g, partial(alm.load_state_dict, state))
+        pairs = zip(self._alms, saved, strict=True)
+        loads = [_named(g, partial(alm._prepare_load, state)) for g, (alm, state) in enumerate(pairs)]
+        for g, load in enumerate(loads):
+            _named(g, load)
 
     # ------------------------------------------------------------------ routing
     def _split_objectives(self, objectives: Tensor | Sequence[Tensor]) -> list[Tensor]:
@@ -304,20 +305,23 @@ class BatchUpdate:
         self._updates, self._split, self._names = list(updates), split, names
         self._given: set[str] = set()
         self._open = True
+        self._broken = False  # a chunk was staged for some problems only: the update can never commit
 
     def add(self, residuals: Mapping[str, Any]) -> None:
-        """Check and stage one chunk for every problem; an error closes the update (nothing is written)."""
+        """Check and stage one chunk for every problem. A chunk refused before any problem staged it (its routing,
+        or problem 0's checks) changes nothing, as for one ALM; one refused by a later problem closes the update
+        (the problems before it staged the chunk), and leaving the ``with`` block then raises: nothing is written."""
         if not self._open:
             raise RuntimeError("this batch outer update is closed; start another with batch.outer_update()")
-        try:
-            parts = self._split(residuals, every=False)
-            for g, (update, part) in enumerate(zip(self._updates, parts, strict=True)):
-                with deferred_warnings(f"problem {g}: "):
-                    _named(g, partial(update.add, part))
-            self._given |= set(residuals)
-        except BaseException:
-            self._open = False  # the problems before the failing one have the chunk staged: none may commit it
-            raise
+        parts = self._split(residuals, every=False)
+        for g, (update, part) in enumerate(zip(self._updates, parts, strict=True)):
+            try:
+                _named(g, partial(update.add, part))
+            except BaseException:
+                if g > 0:
+                    self._open, self._broken = False, True
+                raise
+        self._given |= set(residuals)
 
     def commit(self) -> None:
         """Check every problem's update, then write them all (see :meth:`Batch.outer_update`)."""
@@ -327,14 +331,14 @@ class BatchUpdate:
         missing = sorted(self._names - self._given)
         if missing:
             raise KeyError(f"the batch's outer update: block(s) {missing} never given; nothing was written")
-        writes = []
-        for g, update in enumerate(self._updates):
-            with deferred_warnings(f"problem {g}: "):
-                writes.append(_named(g, update.prepare))
-        with deferred_warnings():
-            for g, write in enumerate(writes):
-                with deferred_warnings(f"problem {g}: "):
-                    write()
+        writes = [_named(g, update.prepare) for g, update in enumerate(self._updates)]
+        said: dict[tuple[str, type[Warning]], list[int]] = {}  # each warning once, with the problems that give it
+        for g, write in enumerate(writes):
+            for note in _named(g, write):
+                said.setdefault(note, []).append(g)
+        for (message, category), problems in said.items():
+            which = f"problem {problems[0]}" if len(problems) == 1 else f"problems {_ranges(problems)}"
+            warnings.warn(f"{message} ({which} of the batch)", category, stacklevel=caller_level())
 
     def __enter__(self) -> BatchUpdate:
         return self
@@ -343,6 +347,20 @@ class BatchUpdate:
         if exc_type is None and self._open:
             self.commit()
         self._open = False
+        if exc_type is None and self._broken:
+            raise RuntimeError("this batch outer update was closed by a chunk that a problem refused after others had "
+                               "staged it; nothing was written: start another")  # fmt: skip
+
+
+def _ranges(problems: Sequence[int]) -> str:
+    """``[0, 1, 2, 5]`` as ``"0-2, 5"``."""
+    runs: list[list[int]] = []
+    for g in problems:
+        if runs and g == runs[-1][-1] + 1:
+            runs[-1].append(g)
+        else:
+            runs.append([g])
+    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
 
 
 def _named(g: int, call: Callable[[], Any]) -> Any:

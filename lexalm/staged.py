@@ -59,7 +59,6 @@ price of an :math:`O(\omega/w)` error in the shifts.
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
@@ -69,7 +68,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import caller_level, finite_real, positive_finite
+from ._checks import finite_real, positive_finite
 from .alm import HierarchicalALM, _own
 from .block import ConstraintBlock
 from .cones import row_norms
@@ -79,7 +78,7 @@ from .residuals import Rows, table_shape
 from .schedules import Constant
 from .status import Limit, Status, decide
 from .stopping import grad_sq_norm
-from .update import ChunkResult
+from .update import ChunkResult, Note
 
 __all__ = ["STALL_WARNING", "Calm", "Capped", "StagedALM", "calm_window"]
 
@@ -338,8 +337,15 @@ class StagedALM(HierarchicalALM):
                 return ChunkResult(rows.index, lam, RowStats.of(violation, violation), estimate=estimate, gap=change)
             return ChunkResult(rows.index, lam, RowStats.of(violation, violation))
 
-    def _advance(self, results: Mapping[str, list[ChunkResult]]) -> None:
-        """Keep the stage's estimates and evidence; end the stage on the evidence of ``tol`` or on its cap."""
+    def _advance(self, results: Mapping[str, list[ChunkResult]]) -> list[Note]:
+        """Keep the stage's estimates and evidence; end the stage on the evidence of ``tol`` or on its cap. Returns
+        the warnings to give (once per kind and stage; "gradients" once per run), after every write."""
+        progress = self._progress  # (a stage that ends starts a new one: its warnings are this one's)
+        self._advance_stage(results)
+        notes, progress.notes = progress.notes, []
+        return notes
+
+    def _advance_stage(self, results: Mapping[str, list[ChunkResult]]) -> None:
         for name, chunks in results.items():
             for chunk in chunks:
                 if chunk.estimate is not None:
@@ -372,7 +378,7 @@ class StagedALM(HierarchicalALM):
         cap = self._caps[self._stage]
         ran = self.outer_iteration - self._stage_start()
         if not evidence and cap is None and ran >= STALL_WARNING:
-            self._progress.warn_once(
+            self._progress.note_once(
                 "stall",
                 f"StagedALM: stage {self._stage} has not settled after {ran} outer iterations (the estimate's change "
                 f"{self._progress.last_change:.3g}, the constraints above missing {missing:.3g}, tol {self.tol:g}); "
@@ -483,7 +489,7 @@ class StagedALM(HierarchicalALM):
         params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
         if params:
             return math.sqrt(float(grad_sq_norm(params)))
-        self._progress.warn_once(
+        self._progress.note_once(
             "gradients",
             "StagedALM: the parameters have no gradients at this outer update and no StagedALM.step ran since the "
             "last one (set to None after the step?); without them a stage cannot tell a settled shift from a "
@@ -542,8 +548,8 @@ class StagedALM(HierarchicalALM):
         }  # fmt: skip
         return state
 
-    def _load(self, state_dict: Mapping[str, Any]) -> None:
-        """The stage part is checked before anything is written, then the rest as by HierarchicalALM."""
+    def _loader(self, state_dict: Mapping[str, Any]) -> Callable[[], None]:
+        """The stage part is checked, then the rest as by HierarchicalALM, before anything is written."""
         method = state_dict.get("method") if isinstance(state_dict, Mapping) else None
         if method is not None and method != type(self).__name__:
             raise ValueError(f"the state dict was written by a {method}; this is a {type(self).__name__}")
@@ -577,13 +583,18 @@ class StagedALM(HierarchicalALM):
             raise ValueError(f"the state dict's stage {stage} penalty is {boost!r} times penalty; this StagedALM "
                              f"allows 1 to {top:g} there (max_penalty {self.max_penalty:g}, penalty "
                              f"{self.stage_penalty:g}; the last stage is never raised)")  # fmt: skip
-        super()._load(state_dict)
-        for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
-            for n, value in checked[key].items():
-                tables[n].load(value)
-        self._stage, self._stage_ends = stage, list(ends)
-        self._progress, self._capped, self._calm, self._pin = progress, capped, calm, pin
-        self._set_boost(float(boost))
+        base = super()._loader(state_dict)
+
+        def write() -> None:
+            base()
+            for key, tables in (("shifts", self._shifts), ("estimates", self._estimates)):
+                for n, value in checked[key].items():
+                    tables[n].load(value)
+            self._stage, self._stage_ends = stage, list(ends)
+            self._progress, self._capped, self._calm, self._pin = progress, capped, calm, pin
+            self._set_boost(float(boost))
+
+        return write
 
     def _checked_pin(self, state_dict: Mapping[str, Any], saved: object, stage: int) -> _Pin | None:
         """The pin from a state dict (absent in older ones: none): tables shaped as the multipliers of blocks of
@@ -685,6 +696,7 @@ class _Progress:
     full: bool = False  # whether the last update gave every row of the level (not saved: set by every update)
     window: list[dict[str, Tensor]] = field(default_factory=list)  # the level's estimates at its last updates
     missing: float = math.inf  # what the shifted constraints above missed at the stage's last stationary update
+    notes: list[Note] = field(default_factory=list)  # warnings for the update's end (not saved)
 
     def given_before(self, name: str, index: Tensor | None, rows: int, device: torch.device) -> Tensor:
         """Which of the rows (``index``; ``None``: all ``rows``) an earlier update of the stage gave."""
@@ -733,9 +745,10 @@ class _Progress:
     def ratio(self) -> float:
         return math.nan if self.grad is None or self.grad_max == 0 else self.grad / self.grad_max
 
-    def warn_once(self, kind: str, message: str, category: type[Warning] = RuntimeWarning) -> None:
+    def note_once(self, kind: str, message: str, category: type[Warning] = RuntimeWarning) -> None:
+        """Keep a warning of ``kind`` to give after the update's writes, unless one was given."""
         if kind not in self.warned:
-            warnings.warn(message, category, stacklevel=caller_level())
+            self.notes.append((message, category))
             self.warned.add(kind)
 
 

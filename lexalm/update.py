@@ -3,22 +3,28 @@
 :class:`OuterUpdate` only stages: it checks each chunk (values, rows given twice)
 and keeps what the ALM computes from it (a :class:`ChunkResult`); it writes no
 state of the ALM. :meth:`OuterUpdate.commit` hands the whole :class:`Staged`
-update to the ALM, whose commit is the one place where multipliers are written.
+update to the ALM, which checks it and returns its writes (the one place where
+multipliers are written); the update's warnings (a :data:`Note` each) come after them.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
+from ._checks import caller_level
 from .block import ConstraintBlock
 from .report import RowStats
 from .residuals import Residual, Rows, check_values, table_shape
 
-__all__ = ["ChunkResult", "OuterUpdate", "Staged"]
+__all__ = ["ChunkResult", "Note", "OuterUpdate", "Staged"]
+
+Note = tuple[str, type[Warning]]
+"""A warning an outer update gives once it is written: its message and category."""
 
 
 @dataclass(frozen=True)
@@ -83,7 +89,7 @@ class OuterUpdate:
         blocks: Mapping[str, ConstraintBlock],
         parse: Callable[[Mapping[str, Residual]], dict[str, Rows]],
         evaluate: Callable[[str, Rows], ChunkResult],
-        prepare: Callable[[Staged], Callable[[], None]],
+        prepare: Callable[[Staged], Callable[[], list[Note]]],
         defer_dense: bool = False,
         version: Callable[[], object] = lambda: None,
     ) -> None:
@@ -142,22 +148,25 @@ class OuterUpdate:
         return given + ([None] if name in self._staged.pending else [])
 
     def commit(self) -> None:
-        """Commit every staged chunk as one outer iteration (see :meth:`HierarchicalALM.outer_update`)."""
-        self.prepare()()
+        """Commit every staged chunk as one outer iteration (see :meth:`HierarchicalALM.outer_update`); the warnings
+        of the update come after its writes."""
+        for message, category in self.prepare()():
+            warnings.warn(message, category, stacklevel=caller_level())
 
-    def prepare(self) -> Callable[[], None]:
-        """Every check of :meth:`commit`, nothing written; closes the update and returns its writes, which raise only
-        where the ALM changed in between (:class:`lexalm.Batch` checks all its problems' updates, then writes them
-        all)."""
+    def prepare(self) -> Callable[[], list[Note]]:
+        """Every check of :meth:`commit`, nothing written; closes the update and returns its writes, which raise
+        only where the ALM changed in between (another update or a load, or a residual of another shape), before
+        writing anything, and return the warnings the update has to give (:class:`lexalm.Batch` checks all its
+        problems' updates, then writes them all, then warns)."""
         if not self._open:
             raise RuntimeError("this outer update is closed")
         self._open = False
         self._check_current()
         write = self._prepare(self._staged)
 
-        def checked() -> None:
+        def checked() -> list[Note]:
             self._check_current()
-            write()
+            return write()
 
         return checked
 

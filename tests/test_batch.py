@@ -205,7 +205,9 @@ def test_warnings_made_errors_come_after_every_problem_is_written():
     xs, batch = staged_batch()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        with pytest.raises(RuntimeWarning, match=r"^problem 0: StagedALM: the parameters have no gradients"):
+        with pytest.raises(
+            RuntimeWarning, match=r"^StagedALM: the parameters have no gradients.*\(problems 0, 1 of the batch\)$"
+        ):
             batch.update_multipliers(case7_residuals(torch.stack(xs).detach() + 1))
     twins, quiet = staged_batch()
     with warnings.catch_warnings():
@@ -360,3 +362,97 @@ def test_a_chunked_batch_update_is_the_problems_chunked_updates_and_a_bad_chunk_
     with pytest.raises(RuntimeError, match="closed"):
         u.commit()
     assert tables(batch, ("rows", "eq")) == before
+    with pytest.raises(RuntimeError, match="closed by a chunk that a problem refused"), batch.outer_update() as u:  # noqa: SIM117 (the inner error is caught in the block)
+        with pytest.raises(ValueError, match=r"^problem 1: "):  # caught inside the block, as a user might
+            u.add({"rows": bad, "eq": torch.zeros(2, 1)})
+    with batch.outer_update() as u:  # a chunk refused before any problem staged it changes nothing, as for one ALM
+        with pytest.raises(KeyError, match="unknown block"):
+            u.add({"row": [(v[first], first) for v in values]})
+        u.add({"rows": list(values), "eq": torch.zeros(2, 1)})
+    assert [a.outer_iteration for a in batch] == [2, 2]
+
+
+def test_warnings_keep_python_s_filters_and_show_once_records():
+    """An update gives its warnings with warnings.warn at the user's line: a warning the default filter showed once
+    stays shown once across updates (before: every update reset the record, and it came back each outer
+    iteration), a filter by module hides StagedALM's, and a filter by the start of the message hides a batch's."""
+    x = torch.zeros(3, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        for _ in range(5):
+            for _ in range(3):
+                warnings.warn("the user's own warning", UserWarning, stacklevel=1)
+            alm.update_multipliers({"c": torch.ones(1)})
+    assert sum("the user's own warning" in str(w.message) for w in caught) == 1
+    staged = StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        warnings.filterwarnings("ignore", category=RuntimeWarning, module=__name__)
+        staged.update_multipliers({"c": torch.ones(1)})  # no gradients: StagedALM warns, from this module's line
+    assert not caught
+    xs = [torch.zeros(3, requires_grad=True) for _ in range(3)]
+    batch = Batch([StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))])
+                   for x in xs])  # fmt: skip
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        batch.update_multipliers({"c": torch.ones(3, 1)})
+    assert len(caught) == 1 and str(caught[0].message).endswith("(problems 0-2 of the batch)")
+    assert caught[0].filename == __file__
+    twin = Batch([StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))])
+                  for x in xs])  # fmt: skip
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        warnings.filterwarnings("ignore", message="StagedALM: the parameters have no gradients")
+        twin.update_multipliers({"c": torch.ones(3, 1)})
+    assert not caught
+
+
+def test_load_hooks_run_before_the_checks_and_a_refusing_one_loads_no_problem():
+    """A pre-hook that translates an old state dict is applied before the checks (before: the checks ran on a
+    hook-less copy and refused it); one that raises on problem 1 leaves problem 0 as it was."""
+    _, batch = small_batch()
+    saved = copy.deepcopy(batch.state_dict())
+    for state in saved["problems"]:
+        state["blocks"]["old_high"] = state["blocks"].pop("high")
+
+    def translate(alm, state):
+        state = copy.deepcopy(state)
+        state["blocks"]["high"] = state["blocks"].pop("old_high")
+        return state
+
+    _, fresh = adam_problems([0, 1, 2])
+    again = Batch(fresh)
+    for alm in again:
+        alm.register_load_state_dict_pre_hook(translate)
+    again.load_state_dict(saved)
+    assert tables(again) == tables(batch)
+    _, fresh = adam_problems([0, 1, 2])
+    refusing = Batch(fresh)
+
+    def refuse(alm, state):
+        raise ValueError("not this one")
+
+    refusing[1].register_load_state_dict_pre_hook(refuse)
+    with pytest.raises(ValueError, match=r"^problem 1: not this one"):
+        refusing.load_state_dict(batch.state_dict())
+    assert [a.outer_iteration for a in refusing] == [0, 0, 0]
+
+
+def test_a_residual_of_another_shape_given_during_an_update_writes_nothing():
+    """A first lagrangian inside an open outer update sets a block's shape (4 rows) other than the update's (3):
+    the commit is refused before any write (before: the first block's multipliers were written, the counter not)."""
+    x = torch.zeros(4, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("q", cones.Zero(), priority=0, shape=(2,)),
+        ConstraintBlock("r", cones.Nonpositive(), priority=1)], check_schedules=False)  # fmt: skip
+    with (
+        pytest.raises(
+            ValueError, match=r"block 'r': this outer update's residual has shape \(3,\), the block's is \(4,\)"
+        ),
+        alm.outer_update() as u,
+    ):
+        u.add({"q": torch.ones(2)})
+        u.add({"r": torch.ones(3)})
+        alm.lagrangian(x.sum(), {"q": x[:2], "r": x - 1})
+    assert alm.outer_iteration == 0 and alm.multipliers("q").tolist() == [0.0, 0.0]
