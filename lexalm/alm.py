@@ -555,7 +555,7 @@ class HierarchicalALM(Optimizer):
     # ------------------------------------------------------------------ internals
     def _prepare(self, staged: Staged) -> Callable[[], list[Note]]:
         """Every check of an outer update (nothing is written if one fails); returns the writes: tables, state,
-        penalties, then the variant's :meth:`_advance`, which return the warnings to give after them.
+        penalties, then the variant's :meth:`_advance`; they return the warnings to give after them.
 
         Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
         blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.

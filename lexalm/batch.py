@@ -36,7 +36,7 @@ the user's to keep apart).
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, get_args
@@ -80,22 +80,23 @@ class BatchReport:
         """
         if status not in get_args(Status):
             raise ValueError(f"status must be one of {get_args(Status)}, got {status!r}")
-        levels = len(self.reports[0].levels) if self.reports else 0
-        if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level < levels:
-            raise ValueError(f"level must be an int in [0, {levels}), got {level!r}")
+        if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level < self._levels:
+            raise ValueError(f"level must be an int in [0, {self._levels}), got {level!r}")
         return [g for g, s in enumerate(self.statuses) if s[level] == status]
 
+    @property
+    def _levels(self) -> int:
+        return len(self.reports[0].levels) if self.reports else 0
+
     def __str__(self) -> str:
-        levels = len(self.reports[0].levels) if self.reports else 0
-        head = ["problem", *(f"level {k}" for k in range(levels)), "largest shift per level"]
+        head = ["problem", *(f"level {k}" for k in range(self._levels)), "largest shift per level"]
         rows = [
             [str(g), *(lv.status for lv in r.levels), ", ".join(f"{lv.shift_max:.3g}" for lv in r.levels)]
             for g, r in enumerate(self.reports)
         ]
         widths = [max(len(x) for x in col) for col in zip(head, *rows, strict=True)]
         line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
-        methods = {r.method for r in self.reports}
-        method = methods.pop() if len(methods) == 1 else "ALM"
+        method = _one_name(r.method for r in self.reports)
         i = sorted({r.outer_iteration for r in self.reports})
         title = f"Batch of {len(self.reports)} {method} problems at outer iteration {', '.join(map(str, i))}"
         return "\n".join([title, line(head), line(["-" * w for w in widths]), *map(line, rows)])
@@ -173,7 +174,7 @@ class Batch:
         return iter(self._alms)
 
     def __repr__(self) -> str:
-        return f"Batch({len(self)} × {type(self._alms[0]).__name__}, levels={self._alms[0].levels})"
+        return f"Batch({len(self)} × {_one_name(type(a).__name__ for a in self._alms)}, levels={self._alms[0].levels})"
 
     # ------------------------------------------------------------------ the loop's verbs
     def lagrangian(self, objectives: Tensor | Sequence[Tensor], residuals: Mapping[str, Any]) -> Tensor:
@@ -350,6 +351,12 @@ class BatchUpdate:
         if exc_type is None and self._broken:
             raise RuntimeError("this batch outer update was closed by a chunk that a problem refused after others had "
                                "staged it; nothing was written: start another")  # fmt: skip
+
+
+def _one_name(names: Iterable[str]) -> str:
+    """The problems' class name if they share one, else ``"ALM"``."""
+    distinct = set(names)
+    return distinct.pop() if len(distinct) == 1 else "ALM"
 
 
 def _ranges(problems: Sequence[int]) -> str:

@@ -456,3 +456,23 @@ def test_a_residual_of_another_shape_given_during_an_update_writes_nothing():
         u.add({"r": torch.ones(3)})
         alm.lagrangian(x.sum(), {"q": x[:2], "r": x - 1})
     assert alm.outer_iteration == 0 and alm.multipliers("q").tolist() == [0.0, 0.0]
+
+
+def test_the_report_refuses_unknown_statuses_and_levels_and_names_a_mixed_batch():
+    """BatchReport.problems with a typo'd status or a level the problems lack is an error (before: [] for a typo);
+    a batch of HierarchicalALM and StagedALM problems is titled by neither alone; the levels check ignores the order
+    of names within a level."""
+    xs = [torch.zeros(3, requires_grad=True) for _ in range(2)]
+    two = [ConstraintBlock("a", cones.Nonpositive(), shape=(1,)), ConstraintBlock("b", cones.Zero(), shape=(1,))]
+    batch = Batch([HierarchicalALM(torch.optim.SGD([xs[0]], lr=0.1), two),
+                   StagedALM(torch.optim.SGD([xs[1]], lr=0.1), two[::-1])])  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (StagedALM: no gradients)
+        batch.update_multipliers({"a": torch.ones(2, 1), "b": torch.zeros(2, 1)})
+    report = batch.report()
+    assert report.problems(0, "not settled") == [0, 1]
+    with pytest.raises(ValueError, match="status must be one of"):
+        report.problems(0, "Infeasible")
+    with pytest.raises(ValueError, match=r"level must be an int in \[0, 1\), got 1"):
+        report.problems(1, "feasible")
+    assert str(report).startswith("Batch of 2 ALM problems") and repr(batch).startswith("Batch(2 × ALM,")
