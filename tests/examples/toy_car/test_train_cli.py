@@ -92,6 +92,42 @@ def test_summarize_reads_results(tmp_path, capsys):
     assert (tmp_path / "table.png").stat().st_size > 10_000
 
 
+def test_summarize_merges_the_runs_of_a_seed_and_refuses_conflicts(tmp_path, capsys):
+    import pytest
+
+    from examples.toy_car.summarize import main as summarize
+
+    def figures(rate, events=600):
+        return {"collision_rate": rate, "collision_ci95": [0.0, 0.5], "collision_rate_event": rate * 2,
+                "events": events, "acc_violation_step_share": 0.01, "acc_excess_mean": 0.1, "acc_excess_max": 0.2,
+                "offroad_rate": 0.0}  # fmt: skip
+
+    def run(method, rate, precision, seconds, **kw):  # one method per run, as --methods makes; each has the expert
+        return {"seed": 1, "seconds": seconds, "preset": "paper", "rollouts": 2000, "event_probability": 0.3,
+                "trigger_distance": 1.15, "train": {"precision": precision},
+                "methods": {"expert": figures(0.17), method: figures(rate)}, **kw}  # fmt: skip
+
+    paths = []
+    for k, r in enumerate((run("hierarchical", 0.0, "bf16", 100.0), run("acc_only", 0.19, "fp32", 200.0),
+                           run("flat", 0.11, "fp32", 300.0))):  # fmt: skip
+        paths.append(tmp_path / f"{k}.json")
+        paths[-1].write_text(json.dumps(r))
+    summarize([str(p) for p in paths])
+    out = capsys.readouterr().out
+    assert "| 1 | 17.0% | 0.0% | 19.0% | 11.0% | yes |" in out  # one row of Table I from the three runs
+    assert "| 1 | hierarchical (bf16) |" in out and "| 1 | acc_only (fp32) |" in out and "| 1 | expert |" in out
+    assert "600 s" in out  # the seed's runs' wall times together
+    bad = tmp_path / "bad.json"
+    other_expert = run("flat", 0.11, "fp32", 1.0)
+    other_expert["methods"]["expert"]["events"] = 599
+    other_calibration = run("flat", 0.11, "fp32", 1.0, event_probability=0.45)
+    for wrong, message in ((other_expert, "expert with different events"),
+                           (other_calibration, "differ in event_probability")):  # fmt: skip
+        bad.write_text(json.dumps(wrong))
+        with pytest.raises(ValueError, match=f"seed 1: two runs .*{message}"):
+            summarize([str(paths[0]), str(bad)])
+
+
 def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
     import pytest
 
