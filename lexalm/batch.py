@@ -39,7 +39,7 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, get_args
+from typing import Any, get_args, overload
 
 from torch import Tensor
 
@@ -166,9 +166,13 @@ class Batch:
     def __len__(self) -> int:
         return len(self._alms)
 
-    def __getitem__(self, g: int) -> HierarchicalALM:
-        """Problem ``g``'s ALM."""
-        return self._alms[g]
+    @overload
+    def __getitem__(self, g: int) -> HierarchicalALM: ...
+    @overload
+    def __getitem__(self, g: slice) -> Batch: ...
+    def __getitem__(self, g: int | slice) -> HierarchicalALM | Batch:
+        """Problem ``g``'s ALM; a slice is the Batch of those problems (the same ALMs, not copies)."""
+        return Batch(self._alms[g]) if isinstance(g, slice) else self._alms[g]
 
     def __iter__(self) -> Iterator[HierarchicalALM]:
         return iter(self._alms)

@@ -250,6 +250,17 @@ def test_construction_refuses_shared_state_and_mismatched_problems():
         Batch([alm, other])
 
 
+def test_a_slice_is_a_batch_of_the_same_alms():
+    alms = [HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
+                            [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))]) for _ in range(4)]  # fmt: skip
+    batch = Batch(alms)
+    part = batch[1:4:2]
+    assert isinstance(part, Batch) and list(part) == [alms[1], alms[3]] and part[1] is alms[3]
+    assert batch[-1] is alms[3]
+    with pytest.raises(ValueError, match="at least one"):
+        batch[2:2]
+
+
 def test_state_dict_round_trip_and_a_refused_load_changes_nothing():
     _, batch = small_batch()
     saved = copy.deepcopy(batch.state_dict())
