@@ -31,7 +31,7 @@ from .config import Config, TrainConfig, preset
 from .dataset import load_or_generate
 from .evaluate import metrics, required_deceleration, rollout
 from .expert import Expert
-from .train import METHODS, Data, ResumeError, slow_bf16, train
+from .train import METHODS, Data, ResumeError, slow_bf16, train, training_seconds
 
 COLUMNS = {"expert": "Expert Controller", "hierarchical": "Hierarchical IALM",
            "acc_only": "Only Total Acceleration Constraint", "flat": "Both Constraints at Same Level"}  # fmt: skip
@@ -199,6 +199,7 @@ def run(args: argparse.Namespace, cfg: Config, out: Path, world: int, rank: int)
         with torch.no_grad():
             m["bc_mse"] = float(policy.bc_loss(policy(held.get("observation"), standardized=True), held.get("action")))
         m["report"] = report.to_dict()
+        m["train_seconds"] = training_seconds(hist)  # every sitting's (results["seconds"]: this process's only)
         results["methods"][method] = m
         histories[method] = hist
         log(f"{method}: collision {100 * m['collision_rate']:.1f}% ({time.perf_counter() - t0:.0f}s)\n{report}")

@@ -54,7 +54,10 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| {m} | {sum(coll.values()) / len(coll):.1f}%, seed {wc}: {coll[wc]:.1f}% | "
               f"{sum(off.values()) / len(off):.1f}%, seed {wo}: {off[wo]:.1f}% |")  # fmt: skip
     secs = [r["seconds"] for r in runs]
-    print(f"\nwall time per seed (its runs together): {min(secs):.0f}–{max(secs):.0f} s")
+    print(f"\nwall time per seed (its runs' processes together): {min(secs):.0f}–{max(secs):.0f} s")
+    for r in runs:  # every sitting of a resumed run; unknown for a checkpoint older than the per-iteration times
+        t = {m: r["methods"][m].get("train_seconds") for m in names if m != "expert"}
+        print(f"seed {r['seed']} training: " + ", ".join(f"{m} {_seconds(v)}" for m, v in t.items()))
     if args.figure is not None:
         from .figures import table_figure
 
@@ -106,6 +109,10 @@ def _close(x, y) -> bool:
     if isinstance(x, list) and isinstance(y, list):
         return len(x) == len(y) and all(_close(u, v) for u, v in zip(x, y, strict=True))
     return isinstance(y, float | int) and math.isclose(x, y, rel_tol=1e-9, abs_tol=1e-12)
+
+
+def _seconds(value: float | None) -> str:
+    return "unknown" if value is None else f"{value:.0f} s"
 
 
 def _named(run: dict, method: str) -> str:

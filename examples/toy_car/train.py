@@ -267,6 +267,14 @@ def _differences(saved: object, now: object, path: str = "") -> list[str]:
     return [] if saved == now else [f"{path[:-1]} {saved!r} there, {now!r} here"]
 
 
+def training_seconds(history: list[dict]) -> float | None:
+    """The training time of the outer iterations in ``history``, over every sitting that resumed the run; ``None``
+    where an iteration's time is not known (a checkpoint older than the per-iteration times)."""
+    if any("seconds" not in h for h in history):
+        return None
+    return sum(h["seconds"] for h in history)
+
+
 def read_checkpoint(ckpt: Path, record: dict, device: torch.device | str) -> dict:
     """The checkpoint at ``ckpt``, checked readable and made by the run ``record`` describes.
 
@@ -416,6 +424,7 @@ def train(
     bar = tqdm(total=tc.outer * tc.inner, initial=alm.outer_iteration * tc.inner, desc=method,
                disable=not progress or rank > 0, dynamic_ncols=True)  # fmt: skip
     while alm.outer_iteration < tc.outer:
+        began = time.perf_counter()
         for _ in range(tc.inner):
             bc, lagrangian = batches.step_loss(run)
             alm.zero_grad()
@@ -426,6 +435,7 @@ def train(
         outer_update(alm, run.policy, data, cfg, shard=shard)
         rep = alm.report().to_dict()
         rep["bc_mse_train"] = float(bc.detach())
+        rep["seconds"] = time.perf_counter() - began  # checkpointed with the history: a resumed run's time adds up
         run.history.append(rep)
         maxima = {k.split("/")[1] + "_max": f"{v:.3f}" for k, v in rep.items() if k.endswith("violation_max")}
         bar.set_postfix(outer=alm.outer_iteration, bc=f"{rep['bc_mse_train']:.3f}", **maxima)

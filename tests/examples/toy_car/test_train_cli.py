@@ -9,7 +9,7 @@ import torch
 from examples.toy_car.__main__ import main
 from examples.toy_car.config import preset
 from examples.toy_car.dataset import load_or_generate
-from examples.toy_car.train import METHODS, Data, make_blocks, train
+from examples.toy_car.train import METHODS, Data, make_blocks, train, training_seconds
 
 TINY = preset("tiny")
 
@@ -28,6 +28,11 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
         assert torch.equal(alm_full.multipliers(name), alm_res.multipliers(name))
     assert len(hist) == TINY.train.outer
     assert not (tmp_path / "ckpt.pt.tmp").exists()
+    # the training time adds up over the sittings: the first iteration's from the checkpoint, the rest from here
+    first = torch.load(ckpt, weights_only=True)["history"][0]["seconds"]
+    assert hist[0]["seconds"] == first and all(h["seconds"] > 0 for h in hist)
+    assert training_seconds(hist) == sum(h["seconds"] for h in hist)
+    assert training_seconds([{"seconds": 1.0}, {}]) is None  # an older checkpoint's iterations: not known
 
 
 def test_blocks_per_method(tmp_path):
@@ -72,6 +77,8 @@ def test_cli_end_to_end_tiny(tmp_path, capsys):
     # a second run with --resume reuses the dataset cache and the finished checkpoints
     again = main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--resume"])
     assert again["methods"]["hierarchical"]["collision_rate"] == saved["methods"]["hierarchical"]["collision_rate"]
+    for m in ("hierarchical", "acc_only", "flat"):  # nothing left to train: the first run's time, not this one's 0
+        assert again["methods"][m]["train_seconds"] == saved["methods"][m]["train_seconds"] > 0
 
 
 def test_summarize_reads_results(tmp_path, capsys):
@@ -108,8 +115,13 @@ def test_summarize_merges_the_runs_of_a_seed_and_refuses_conflicts(tmp_path, cap
                 "methods": {"expert": figures(0.17), method: figures(rate)}, **kw}  # fmt: skip
 
     paths = []
-    for k, r in enumerate((run("hierarchical", 0.0, "bf16", 100.0), run("acc_only", 0.19, "fp32", 200.0),
-                           run("flat", 0.11, "fp32", 300.0))):  # fmt: skip
+    runs = (
+        run("hierarchical", 0.0, "bf16", 100.0),
+        run("acc_only", 0.19, "fp32", 200.0),
+        run("flat", 0.11, "fp32", 300.0),
+    )
+    runs[0]["methods"]["hierarchical"]["train_seconds"] = 40.0  # the others' from checkpoints without the times
+    for k, r in enumerate(runs):
         paths.append(tmp_path / f"{k}.json")
         paths[-1].write_text(json.dumps(r))
     summarize([str(p) for p in paths])
@@ -117,6 +129,7 @@ def test_summarize_merges_the_runs_of_a_seed_and_refuses_conflicts(tmp_path, cap
     assert "| 1 | 17.0% | 0.0% | 19.0% | 11.0% | yes |" in out  # one row of Table I from the three runs
     assert "| 1 | hierarchical (bf16) |" in out and "| 1 | acc_only (fp32) |" in out and "| 1 | expert |" in out
     assert "600 s" in out  # the seed's runs' wall times together
+    assert "seed 1 training: hierarchical 40 s, acc_only unknown, flat unknown" in out
     bad = tmp_path / "bad.json"
     other_expert = run("flat", 0.11, "fp32", 1.0)
     other_expert["methods"]["expert"]["events"] = 599
