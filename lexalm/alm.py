@@ -307,11 +307,13 @@ class HierarchicalALM(Optimizer):
             for name, rows in parsed.items():
                 check_values(self._blocks[name], rows)
         total = self._objective_term(objective.reshape(()))
+        first = self._reference is None  # the weights settle the first time every shape is known
+        if first:
+            settled = self._settled({n: parsed[n].shape if n in parsed else t.shape for n, t in self._tables.items()})
+            _warn(settled)  # before any write (the tables' shapes too): an error changes nothing
         for name, rows in parsed.items():
             self._tables[name].allocate(rows.shape)
-        if self._reference is None:  # the first time every shape is known
-            settled = self._settled({n: t.shape for n, t in self._tables.items()})
-            _warn(settled)  # before the writes: an error changes nothing
+        if first:
             self._settle(settled)
             self._penalties.set(self._in_force(self._penalties_at(self.outer_iteration)))
         for name, rows in parsed.items():

@@ -238,14 +238,19 @@ class StagedALM(HierarchicalALM):
                 "use HierarchicalALM under torch.distributed, or process_group=None for independent runs"
             )
         levels = len(self._levels)
+        bad = (
+            f"max_stage_iterations must be a positive int, None or one of those per level, got {max_stage_iterations!r}"
+        )
         if max_stage_iterations is None or isinstance(max_stage_iterations, int):
             caps = [max_stage_iterations] * levels
+        elif not isinstance(max_stage_iterations, Sequence) or isinstance(max_stage_iterations, str):
+            raise TypeError(bad)
         else:
             caps = list(max_stage_iterations)
             if len(caps) != levels:
                 raise ValueError(f"max_stage_iterations gives {len(caps)} values for {levels} levels")
         if any(c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1) for c in caps):
-            raise ValueError(f"max_stage_iterations must be positive ints, got {max_stage_iterations!r}")
+            raise ValueError(bad)
         self._caps: list[int | None] = caps
         self._stage = 0
         self._stage_ends: list[int] = []
@@ -549,10 +554,12 @@ class StagedALM(HierarchicalALM):
         return state
 
     def _loader(self, state_dict: Mapping[str, Any]) -> Callable[[], None]:
-        """The stage part is checked, then the rest as by HierarchicalALM, before anything is written."""
+        """What HierarchicalALM checks (so a wrong multiplier is named as such), then the stage part, before anything
+        is written."""
         method = state_dict.get("method") if isinstance(state_dict, Mapping) else None
         if method is not None and method != type(self).__name__:
             raise ValueError(f"the state dict was written by a {method}; this is a {type(self).__name__}")
+        base = super()._loader(state_dict)
         stages = state_dict.get("stages") if isinstance(state_dict, Mapping) else None
         keys = {"stage", "stage_ends", "shifts", "estimates"}
         if not isinstance(stages, Mapping) or not keys <= set(stages):
@@ -583,7 +590,6 @@ class StagedALM(HierarchicalALM):
             raise ValueError(f"the state dict's stage {stage} penalty is {boost!r} times penalty; this StagedALM "
                              f"allows 1 to {top:g} there (max_penalty {self.max_penalty:g}, penalty "
                              f"{self.stage_penalty:g}; the last stage is never raised)")  # fmt: skip
-        base = super()._loader(state_dict)
 
         def write() -> None:
             base()

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor
@@ -110,7 +110,10 @@ class OuterUpdate:
             raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
         self._check_current()
         staged, blocks = self._staged, self._blocks
-        parsed = self._parse(residuals)
+        # the indices copied: a buffer the caller refills for the next chunk must not move these rows
+        parsed = {
+            n: r if r.index is None else replace(r, index=r.index.clone()) for n, r in self._parse(residuals).items()
+        }
         masks: dict[str, Tensor] = {}
         for name, rows in parsed.items():
             if name in staged.shapes and rows.shape != staged.shapes[name]:

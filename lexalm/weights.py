@@ -133,8 +133,8 @@ def inversions(
     horizon: int = 10_000,
     allowed: int = 3,
 ) -> list[str]:
-    """Successive levels (among those with rows) whose row weights are inverted (a row below weighs more than a row
-    above) at an outer iteration past the first ``allowed`` within ``horizon``; one message per pair, saying which
+    """Successive levels (among those with rows) whose row weights are inverted (a row below weighs at least as much as
+    a row above) at an outer iteration past the first ``allowed`` within ``horizon``; one message per pair, saying which
     blocks and until when.
 
     Example:
@@ -146,7 +146,7 @@ def inversions(
         >>> blocks = {"cap": cap, "floor": floor}
         >>> sched = {n: b.penalty for n, b in blocks.items()}
         >>> print(inversions([["cap"], ["floor"]], blocks, sched, {"cap": 201, "floor": 1})[0])  # doctest: +ELLIPSIS
-        levels 0 and 1: a row of 'floor' (1 row, reduction 'mean') weighs more than a row of 'cap' (201 rows, ...
+        levels 0 and 1: a row of 'floor' (1 row, reduction 'mean') weighs at least as much as a row of 'cap' ...
     """
     # per outer iteration and level: (its lightest row's weight, block), (its heaviest row's weight, block)
     extremes = []
@@ -165,9 +165,9 @@ def inversions(
         until = f"until outer iteration {last + 1}" if last < horizon - 1 else f"for all {horizon} iterations checked"
         out.append(
             f"levels {p} and {below}: a row of {lo!r} ({_rows(rows[lo])}, reduction {blocks[lo].reduction!r}) "
-            f"weighs more than a row of {h!r} ({_rows(rows[h])}, reduction {blocks[h].reduction!r}) {until} "
-            f"({low / high:.3g} times as much at first): the lower level outweighs the higher one; use "
-            "reduction='uniform' or penalties that fall faster below"
+            f"weighs at least as much as a row of {h!r} ({_rows(rows[h])}, reduction {blocks[h].reduction!r}) "
+            f"{until} ({low / high:.3g} times as much at first): the lower level is not lighter than the higher "
+            "one; use reduction='uniform' or penalties that fall faster below"
         )
     return out
 

@@ -573,3 +573,66 @@ def test_a_load_whose_warning_is_an_error_writes_nothing():
     with pytest.warns(ScheduleWarning):
         fresh.load_state_dict(state)
     assert fresh.outer_iteration == 1
+
+
+# ---------------------------------------------------------------- found by a third red team
+def test_a_chunk_s_index_buffer_refilled_for_the_next_chunk_moves_no_rows():
+    """An index tensor the caller refills between chunks: the rows are those of the add (the index was kept by
+    reference, so the first chunk's multipliers went to the second chunk's rows, and a refill of the same block's
+    buffer read as 'row 2 was already given')."""
+    x = torch.zeros(1, requires_grad=True)
+    make = [ConstraintBlock(n, cones.Nonpositive(), shape=(4,), reduction="sum", penalty=2.0) for n in "ab"]
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), make)
+    r, idx = torch.tensor([1.0, 2.0, 3.0, 4.0]), torch.tensor([0, 1])
+    with alm.outer_update() as u:
+        u.add({"a": (r[idx], idx)})
+        idx.copy_(torch.tensor([2, 3]))
+        u.add({"b": (r[idx], idx)})
+    assert alm.multipliers("a").tolist() == [-2.0, -4.0, 0.0, 0.0]  # -gamma * max(c, 0) on the rows given
+    assert alm.multipliers("b").tolist() == [0.0, 0.0, -6.0, -8.0]
+    idx = torch.tensor([0, 1])
+    with alm.outer_update() as u:  # one block in two chunks through one buffer
+        u.add({"a": (r[idx], idx), "b": r})
+        idx.copy_(torch.tensor([2, 3]))
+        u.add({"a": (r[idx], idx)})
+    assert alm.multipliers("a").tolist() == [-4.0, -8.0, -6.0, -8.0]
+
+
+def test_a_first_lagrangian_refused_by_a_schedule_warning_fixes_no_shape():
+    x = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("a", cones.Nonpositive(), penalty=100.0),
+        ConstraintBlock("b", cones.Nonpositive(), priority=1, penalty=schedules.Harmonic(5.0))])  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ScheduleWarning)
+        with pytest.raises(ScheduleWarning, match="levels 0 and 1"):
+            alm.lagrangian(x.sum(), {"a": torch.zeros(100), "b": torch.zeros(1)})
+    assert alm.state_dict()["blocks"]["a"]["shape"] is None  # was (100,): the failed call had fixed it
+    with warnings.catch_warnings():  # 50 rows: a row of 'a' weighs 2, of 'b' 5/(i+1), inverted for 2 iterations only
+        warnings.simplefilter("error")
+        alm.lagrangian(
+            x.sum(), {"a": torch.zeros(50), "b": torch.zeros(1)}
+        )  # was refused: "the block's shape is (100,)"
+    assert alm.state_dict()["blocks"]["a"]["shape"] == [50]
+
+
+def test_a_staged_checkpoint_with_a_wrong_multiplier_names_the_multiplier():
+    x, alm = two_level(alm_class=StagedALM, max_stage_iterations=5)
+    for _ in range(2):
+        alm.lagrangian(x.square().sum(), residuals(x)).backward()
+        alm.step()
+        alm.update_multipliers(residuals(x.detach()))
+    state = alm.state_dict()
+    state["multipliers"]["high"] = torch.zeros(5, dtype=F64)
+    _, fresh = two_level(alm_class=StagedALM, max_stage_iterations=5)
+    with pytest.raises(ValueError, match=r"block 'high': saved multipliers have shape \(5,\)"):  # was: the stage's
+        fresh.load_state_dict(state)  # pin or evidence, which are fine
+    assert fresh.outer_iteration == 0
+
+
+@pytest.mark.parametrize("bad", [2.5, "3", {"a": 1}])
+def test_staged_max_stage_iterations_of_another_type_is_named(bad):
+    x = torch.zeros(1, requires_grad=True)
+    with pytest.raises((TypeError, ValueError), match="max_stage_iterations must be a positive int"):
+        StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,))],
+                  max_stage_iterations=bad)  # fmt: skip

@@ -344,7 +344,7 @@ def test_bad_arguments_name_what_is_wrong():
         StagedALM(opt, blocks, objective_weight=-1.0)
     with pytest.raises(ValueError, match="3 values for 2 levels"):
         StagedALM(opt, blocks, max_stage_iterations=[1, 2, 3])
-    with pytest.raises(ValueError, match="positive ints"):
+    with pytest.raises(ValueError, match="max_stage_iterations must be a positive int"):
         StagedALM(opt, blocks, max_stage_iterations=0)
     with pytest.raises(ValueError, match="window must be an int >= 3"):
         StagedALM(opt, blocks, window=2)
