@@ -46,6 +46,13 @@ def positive_finite(value: object, what: str) -> float:
     return number
 
 
+def flag(value: object, what: str) -> bool:
+    """``value`` checked a bool (a string such as ``"no"`` would read as true)."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{what} must be True or False, got {type(value).__name__} {value!r}")
+    return value
+
+
 def _int(value: object, what: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{what} must be an int, got {type(value).__name__} {value!r}")

@@ -38,7 +38,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import caller_level, nonnegative_int, positive_finite
+from ._checks import caller_level, flag, nonnegative_int, positive_finite
 from .block import ConstraintBlock
 from .checkpoint import FORMAT_VERSION, block_record, dump_history, load_history, mismatches, upgrade
 from .distributed import sync_for
@@ -143,7 +143,8 @@ class HierarchicalALM(Optimizer):
 
         self.optimizer = optimizer
         self.feasibility_tol = positive_finite(feasibility_tol, "feasibility_tol")
-        self.check_values = bool(check_values)
+        self.check_values = flag(check_values, "check_values")
+        check_schedules = flag(check_schedules, "check_schedules")
         self._process_group = process_group
         self._sync = sync_for(process_group)
         self._blocks: dict[str, ConstraintBlock] = {b.name: b for b in blocks}

@@ -636,3 +636,10 @@ def test_staged_max_stage_iterations_of_another_type_is_named(bad):
     with pytest.raises((TypeError, ValueError), match="max_stage_iterations must be a positive int"):
         StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,))],
                   max_stage_iterations=bad)  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["check_values", "check_schedules"])
+def test_a_flag_that_is_not_a_bool_is_named(name):
+    x = torch.zeros(1, requires_grad=True)
+    with pytest.raises(TypeError, match=f"{name} must be True or False, got str 'no'"):  # "no" read as True before
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive())], **{name: "no"})
