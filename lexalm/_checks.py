@@ -10,7 +10,7 @@ import sys
 
 from torch import Tensor
 
-__all__ = ["caller_level", "finite_real", "nonnegative_int", "positive_finite", "positive_int"]
+__all__ = ["caller_level", "finite_real", "flag", "nonnegative_int", "positive_finite", "positive_int"]
 
 _PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 

@@ -309,9 +309,8 @@ class HierarchicalALM(Optimizer):
                 check_values(self._blocks[name], rows)
         total = self._objective_term(objective.reshape(()))
         first = self._reference is None  # the weights settle the first time every shape is known
-        if first:
-            settled = self._settled({n: parsed[n].shape if n in parsed else t.shape for n, t in self._tables.items()})
-            _warn(settled)  # before any write (the tables' shapes too): an error changes nothing
+        settled = self._settled(self._shapes_with(parsed)) if first else None  # (not in the steps that follow)
+        _warn(settled)  # before any write (the tables' shapes too): an error changes nothing
         for name, rows in parsed.items():
             self._tables[name].allocate(rows.shape)
         if first:
@@ -608,6 +607,10 @@ class HierarchicalALM(Optimizer):
             return self._advance(results)
 
         return write
+
+    def _shapes_with(self, parsed: Mapping[str, Rows]) -> dict[str, tuple[int, ...] | None]:
+        """The blocks' residual shapes once ``parsed`` is given (those not given: as known so far)."""
+        return {n: parsed[n].shape if n in parsed else t.shape for n, t in self._tables.items()}
 
     def _check_shapes(self, staged: Staged) -> None:
         """The update's residuals have the shapes the tables have (a first :meth:`lagrangian` may have set one since
