@@ -257,9 +257,10 @@ class Batch:
         if len(saved) != len(self):
             raise ValueError(f"the state dict is of a Batch of {len(saved)} problems; this one has {len(self)}")
         pairs = zip(self._alms, saved, strict=True)
-        loads = [_named(g, partial(alm._prepare_load, state)) for g, (alm, state) in enumerate(pairs)]
-        for g, load in enumerate(loads):
-            _named(g, load)
+        plans = [_named(g, partial(alm._plan_load, state)) for g, (alm, state) in enumerate(pairs)]
+        for g, (alm, plan) in enumerate(zip(self._alms, plans, strict=True)):
+            _named(g, partial(alm._apply, plan))
+            alm._loaded()
 
     # ------------------------------------------------------------------ routing
     def _split_objectives(self, objectives: Tensor | Sequence[Tensor]) -> list[Tensor]:

@@ -24,9 +24,22 @@ from torch import Tensor
 
 from .block import ConstraintBlock
 from .cones import ConvexSet
-from .status import Point
+from .report import RowStats
+from .status import VERDICTS, Point
+from .weights import table_rows
 
-__all__ = ["FORMAT_VERSION", "block_record", "cone_record", "dump_history", "load_history", "mismatches", "upgrade"]
+__all__ = [
+    "FORMAT_VERSION",
+    "block_record",
+    "check_optimizer_groups",
+    "cone_record",
+    "dump_history",
+    "load_figures",
+    "load_history",
+    "load_verdicts",
+    "mismatches",
+    "upgrade",
+]
 
 FORMAT_VERSION = 2
 
@@ -178,3 +191,56 @@ def load_history(saved: object, levels: int, iteration: int) -> tuple[tuple[Poin
             raise ValueError("state dict 'history' iterations are out of order or beyond outer_iteration")
         history.append(tuple(Point(int(r[0]), tuple(r[3:]), r[1], r[2]) for r in rows))
     return tuple(history)
+
+
+def load_figures(
+    saved: object,
+    blocks: Mapping[str, ConstraintBlock],
+    shapes: Mapping[str, tuple[int, ...] | None],
+    device: torch.device,
+) -> dict[str, RowStats]:
+    """The last update's figures from a state dict's ``last_update`` entry (``shapes``: the tables' known ones).
+
+    Raises:
+        ValueError: an entry of an unknown block, or one that is not four finite floats and a row count within the
+            block's rows.
+    """
+    figures = {}
+    for n, entry in saved.items() if isinstance(saved, Mapping) else [("?", None)]:
+        s, r = (entry.get("figures"), entry.get("rows")) if isinstance(entry, Mapping) else (None, None)
+        shape = shapes.get(n)
+        if (
+            n not in blocks
+            or not isinstance(s, Tensor)
+            or s.shape != (4,)
+            or not s.is_floating_point()
+            or s.device.type == "meta"
+            or not bool(torch.isfinite(s).all())
+            or isinstance(r, bool)
+            or not isinstance(r, int)
+            or r < 0
+            or (shape is not None and r > table_rows(blocks[n], shape))
+        ):
+            raise ValueError(f"state dict 'last_update' entry {n!r} is malformed: {entry!r:.120}")
+        figures[n] = RowStats(s.to(device=device), r)
+    return figures
+
+
+def load_verdicts(saved: object, levels: int) -> tuple[str, ...]:
+    """The standing verdicts from a state dict (absent before lexalm 0.3: the rule starts without verdicts)."""
+    verdicts = [] if saved is None else saved
+    if (not isinstance(verdicts, (list, tuple)) or len(verdicts) not in (0, levels)
+            or any(v not in ("", *VERDICTS) for v in verdicts)):  # fmt: skip
+        raise ValueError(f"state dict 'verdicts' must give one of '', {VERDICTS} per level, got {verdicts!r:.120}")
+    return tuple(verdicts)
+
+
+def check_optimizer_groups(optimizer: torch.optim.Optimizer, saved: Mapping[str, Any]) -> None:
+    """The checks of :meth:`torch.optim.Optimizer.load_state_dict` on the parameter groups, made before any write."""
+    groups = saved.get("param_groups")
+    ours = [len(g["params"]) for g in optimizer.param_groups]
+    theirs = [len(g.get("params", ())) for g in groups] if isinstance(groups, list) and all(
+        isinstance(g, Mapping) for g in groups) else None  # fmt: skip
+    if theirs != ours:
+        raise ValueError(f"state dict 'optimizer' has parameter groups of {theirs} parameters, this optimizer's have "
+                         f"{ours}")  # fmt: skip

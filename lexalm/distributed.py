@@ -34,7 +34,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from .report import RowStats
+from .report import NORMS, RowStats
 
 __all__ = ["Sync", "resolve", "sync_for"]
 
@@ -95,9 +95,9 @@ class Sync:
         v = stats.values
         top = v.clone()
         dist.all_reduce(top, op=dist.ReduceOp.MAX, group=self.group)
-        scale = torch.where(top > 0, top, torch.ones_like(top))[[0, 2]]
+        scale = torch.where(top > 0, top, torch.ones_like(top))[NORMS]
         sums = torch.cat(
-            [(v[[0, 2]] / scale).square(), torch.tensor([float(stats.rows)], dtype=v.dtype, device=v.device)]
+            [(v[NORMS] / scale).square(), torch.tensor([float(stats.rows)], dtype=v.dtype, device=v.device)]
         )
         dist.all_reduce(sums, op=dist.ReduceOp.SUM, group=self.group)
         norms = scale * sums[:2].sqrt()

@@ -13,9 +13,9 @@ figures' trend says where they go.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, get_args
+from typing import Any, NamedTuple, get_args
 
 import torch
 from torch import Tensor
@@ -23,7 +23,20 @@ from torch import Tensor
 from .functional import row_norms
 from .status import Status
 
-__all__ = ["BlockReport", "LevelReport", "Report", "RowStats", "assemble"]
+__all__ = ["BlockReport", "Figures", "LevelReport", "Report", "RowStats", "assemble", "build"]
+
+
+class Figures(NamedTuple):
+    """A block's four report figures over some rows, as floats (:meth:`RowStats.floats`)."""
+
+    violation_norm: float
+    violation_max: float
+    shift_norm: float
+    shift_max: float
+
+
+NORMS, MAXES = [0, 2], [1, 3]
+"""Where :attr:`RowStats.values` holds the 2-norms and the maxima (the order of :class:`Figures`)."""
 
 
 @dataclass(frozen=True)
@@ -31,7 +44,8 @@ class RowStats:
     r"""The report's figures of some rows of one block, kept as one tensor so that reading them is one host sync.
 
     Attributes:
-        values: ``[violation 2-norm, max violation, shift 2-norm, max shift]`` over the rows (zeros for none),
+        values: The :class:`Figures` ``[violation 2-norm, max violation, shift 2-norm, max shift]`` over the rows
+            (zeros for none),
             where a row's violation is :math:`\operatorname{dist}(c_r, \mathcal K)` and its shift the
             closest-feasible shift estimate's norm; the 2-norms are computed scaled, so that rows of 1e20 do not
             overflow float32.
@@ -68,10 +82,15 @@ class RowStats:
     def to(self, device: torch.device | str) -> RowStats:
         return RowStats(self.values.to(device), self.rows)
 
-    def floats(self) -> tuple[float, float, float, float]:
+    def floats(self) -> Figures:
         """The four figures as floats (one host sync)."""
-        a, b, c, d = self.values.tolist()
-        return a, b, c, d
+        return self.floats_of(self.values.tolist())
+
+    @staticmethod
+    def floats_of(values: Sequence[float]) -> Figures:
+        """:class:`Figures` of a :attr:`values` already read to the host (one sync for many blocks)."""
+        a, b, c, d = values
+        return Figures(a, b, c, d)
 
 
 def _norm(x: Tensor) -> Tensor:
@@ -297,3 +316,31 @@ def assemble(
         for k, (blocks, (status, shift, viol)) in enumerate(zip(levels, decisions))
     ]
     return Report(outer_iteration, tuple(out), tol, source, method)
+
+
+def build(
+    levels: Sequence[Sequence[str]],
+    priorities: Mapping[str, int],
+    penalties: Mapping[str, float],
+    figures: Mapping[str, RowStats],
+    multiplier_norm: Callable[[str], float],
+    decisions: Sequence[tuple[str, Any, Any]],
+    tol: float,
+    outer_iteration: int,
+    source: str,
+    method: str = "HierarchicalALM",
+) -> Report:
+    """A :class:`Report` from every block's figures (a block without: NaN) and each level's decision.
+
+    Args:
+        levels: Per level, highest priority first, its block names.
+        priorities, penalties: Per block, its priority and the penalty in force.
+        figures: Per block, its :class:`RowStats`.
+        multiplier_norm: A block's :math:`\\lVert\\lambda\\rVert_2`.
+        decisions, tol, outer_iteration, source, method: As in :func:`assemble`.
+    """
+    blocks = [
+        [BlockReport.from_stats(n, priorities[n], k, penalties[n], figures.get(n), multiplier_norm(n)) for n in names]
+        for k, names in enumerate(levels)
+    ]
+    return assemble(blocks, decisions, tol, outer_iteration, source, method)

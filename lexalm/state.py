@@ -1,8 +1,8 @@
-"""The outer loop's state: a named record replaced whole at every commit, and the penalties it implies."""
+"""The outer loop's state: a named record replaced whole by every update and load, and the penalties in force."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -10,14 +10,17 @@ from torch import Tensor
 
 from .block import ConstraintBlock
 from .report import RowStats
-from .status import Point
+from .status import VERDICTS, Limit, Point, Status, decide, keep, stands
 
-__all__ = ["OuterState", "Penalties"]
+__all__ = ["Decision", "OuterState", "Penalties"]
+
+Decision = tuple[Status, Limit, Limit]
+"""A level's status, its limit shift and its limit violation (:func:`lexalm.status.decide`)."""
 
 
 @dataclass(frozen=True)
 class OuterState:
-    r"""Where the outer loop stands (besides the multiplier tables, which their own objects hold).
+    r"""Where the outer loop stands (besides the tables, which :class:`~lexalm.tables.Tables` holds).
 
     Attributes:
         iteration: The outer counter ``i``: how many outer updates were committed.
@@ -38,9 +41,61 @@ class OuterState:
         figures = {n: s.to(device) for n, s in self.figures.items()}
         return OuterState(self.iteration, figures, self.history, self.verdicts)
 
+    def advanced(
+        self,
+        figures: Mapping[str, RowStats],
+        levels: Sequence[Sequence[str]],
+        rates: Sequence[tuple[float, ...]],
+        tol: float,
+    ) -> OuterState:
+        """The state after an update with ``figures`` (``rates``: each level's in the inner loop that produced
+        them): the counter advanced, each level's history extended and its verdict kept while it stands."""
+        names = list(figures)
+        values = torch.stack([figures[n].values.double() for n in names]).tolist()  # one host sync
+        floats = dict(zip(names, (RowStats.floats_of(v) for v in values)))
+        i = self.iteration + 1
+        history, verdicts = [], []
+        for k, level in enumerate(levels):
+            old = self.history[k] if k < len(self.history) else ()
+            verdict = self.verdicts[k] if k < len(self.verdicts) else ""
+            given = [floats[n] for n in level if figures[n].rows > 0]
+            if given:  # a level given no rows adds nothing to its history
+                point = Point(i, rates[k], max(f.shift_max for f in given), max(f.violation_max for f in given))
+                old = keep((*old, point))
+                status = decide(old, tol)[0]
+                if status in VERDICTS:
+                    verdict = status
+                elif not stands(verdict, old, tol):
+                    verdict = ""  # a verdict that lapsed does not come back
+            history.append(old)
+            verdicts.append(verdict)
+        return OuterState(i, figures, tuple(history), tuple(verdicts))
+
+    def given(self, level: Sequence[str]) -> bool:
+        """Whether the last update gave rows of ``level`` (every block of it reported, one with rows)."""
+        last = self.figures
+        return all(n in last for n in level) and any(last[n].rows > 0 for n in level)
+
+    def decisions(self, levels: Sequence[Sequence[str]], tol: float) -> list[Decision]:
+        """Each level's status and limits by :func:`lexalm.status.decide` (unknown: no rows at the last update);
+        where the rule reads "not settled", the level's verdict, if it still stood at the last update."""
+        out = []
+        for k, level in enumerate(levels):
+            history = self.history[k] if k < len(self.history) else ()
+            if not self.given(level):
+                history = ()
+            elif not history:  # figures without a history (a format-1 checkpoint): the rule starts over from them
+                figures = [self.figures[n].floats() for n in level if self.figures[n].rows > 0]
+                shift, violation = max(f.shift_max for f in figures), max(f.violation_max for f in figures)
+                history = (Point(self.iteration, (), shift, violation),)
+            status, shift_limit, violation_limit = decide(history, tol)
+            verdict = self.verdicts[k] if k < len(self.verdicts) else ""  # standing, as of the update
+            out.append((verdict if status == "not settled" and verdict else status, shift_limit, violation_limit))  # type: ignore[arg-type]
+        return out
+
 
 class Penalties:
-    """Every block's penalty :math:`\\gamma_i` at the current outer iteration.
+    """Every block's penalty :math:`\\gamma_i` in force at the current outer iteration.
 
     Held twice: as floats (for reports, checks, messages) and as 0-d tensors on the
     tables' device, filled in place, so that a compiled training step sees the same

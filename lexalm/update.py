@@ -1,10 +1,11 @@
 """A chunked outer update: chunks of residuals are checked and evaluated as they come, then committed at once.
 
 :class:`OuterUpdate` only stages: it checks each chunk (values, rows given twice)
-and keeps what the ALM computes from it (a :class:`ChunkResult`); it writes no
-state of the ALM. :meth:`OuterUpdate.commit` hands the whole :class:`Staged`
-update to the ALM, which checks it and returns its writes (the one place where
-multipliers are written); the update's warnings (a :data:`Note` each) come after them.
+and keeps what the ALM's method computes from it (a :class:`ChunkResult`); it writes no
+state of the ALM. :meth:`OuterUpdate.commit` hands the whole update (its :class:`Chunks`)
+to the ALM, which checks it into a :class:`~lexalm.plan.Plan` and applies that (the one
+place where an ALM's state is written); the update's warnings (a :data:`Note` each) come
+after the writes.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -21,7 +23,7 @@ from .block import ConstraintBlock
 from .report import RowStats
 from .residuals import Residual, Rows, check_values, table_shape
 
-__all__ = ["ChunkResult", "Note", "OuterUpdate", "Staged"]
+__all__ = ["ChunkResult", "Chunks", "Note", "OuterUpdate"]
 
 Note = tuple[str, type[Warning]]
 """A warning an outer update gives once it is written: its message and category."""
@@ -29,7 +31,7 @@ Note = tuple[str, type[Warning]]
 
 @dataclass(frozen=True)
 class ChunkResult:
-    """What the ALM computes from one chunk of one block at an outer update (nothing is written yet).
+    """What the ALM's method computes from one chunk of one block at an outer update (nothing is written yet).
 
     Attributes:
         index: The chunk's rows (``None``: every row).
@@ -50,8 +52,8 @@ class ChunkResult:
 
 
 @dataclass
-class Staged:
-    """A complete outer update, ready to commit: per block, its chunks in the order given.
+class Chunks:
+    """The chunks an outer update has staged: per block, in the order given.
 
     Attributes:
         shapes: Each block's full residual shape.
@@ -89,19 +91,20 @@ class OuterUpdate:
         blocks: Mapping[str, ConstraintBlock],
         parse: Callable[[Mapping[str, Residual]], dict[str, Rows]],
         evaluate: Callable[[str, Rows], ChunkResult],
-        prepare: Callable[[Staged], Callable[[], list[Note]]],
+        plan: Callable[[Chunks], Any],
+        apply: Callable[[Any], list[Note]],
         defer_dense: bool = False,
         version: Callable[[], object] = lambda: None,
     ) -> None:
-        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation and ``prepare`` (the
-        checks of a commit, which return its writes), and
-        ``version``: what identifies the ALM's state (it changes with every commit and load)."""
+        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation, ``plan`` (every check
+        of a commit, into a :class:`~lexalm.plan.Plan`), ``apply`` (its writes, which return the warnings to give),
+        and ``version``: what identifies the ALM's state (it changes with every commit and load)."""
         self._blocks = blocks
-        self._parse, self._evaluate, self._prepare = parse, evaluate, prepare
+        self._parse, self._evaluate, self._plan, self._apply = parse, evaluate, plan, apply
         self._version, self._began = version, version()
         self._defer_dense = defer_dense  # dense residuals wait for their average over the ranks
         self._open = True
-        self._staged = Staged()
+        self._staged = Chunks()
         self._seen: dict[str, Tensor] = {}  # rows given so far, built from a block's second chunk on
 
     def add(self, residuals: Mapping[str, Residual]) -> None:
@@ -165,16 +168,16 @@ class OuterUpdate:
             raise RuntimeError("this outer update is closed")
         self._open = False
         self._check_current()
-        write = self._prepare(self._staged)
+        plan = self._plan(self._staged)
 
         def checked() -> list[Note]:
             self._check_current()
-            return write()
+            return self._apply(plan)
 
         return checked
 
     def _check_current(self) -> None:
-        if self._version() is not self._began:
+        if self._version() != self._began:
             self._open = False
             raise RuntimeError(
                 "the ALM changed since this outer update began (another update was committed, or a state dict "

@@ -16,7 +16,7 @@ from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
 def snapshot(alm: HierarchicalALM):
     return (
         alm.outer_iteration,
-        {b.name: alm.multipliers(b.name) for b in alm.blocks if alm._tables[b.name].values is not None},
+        {b.name: alm.multipliers(b.name) for b in alm.blocks if alm._tables.shapes()[b.name] is not None},
         {b.name: alm.penalty(b.name) for b in alm.blocks},
         copy.deepcopy(alm.optimizer.state_dict()),
         str(alm.report()),
@@ -553,8 +553,8 @@ def long_run_problem(outer: int):
     )
     for _ in range(outer):
         g0, g1 = alm.penalty("high"), alm.penalty("low")
-        t0 = 1.0 + float(alm._tables["high"].values) / g0  # piece where x - 1 - lam0/g0 > 0
-        t1 = 2.0 + float(alm._tables["low"].values) / g1  # piece where x - 2 - lam1/g1 < 0
+        t0 = 1.0 + float(alm._tables.table("multipliers", "high").values) / g0  # piece where x - 1 - lam0/g0 > 0
+        t1 = 2.0 + float(alm._tables.table("multipliers", "low").values) / g1  # piece where x - 2 - lam1/g1 < 0
 
         def L(v, g0=g0, g1=g1, t0=t0, t1=t1):
             return 0.5 * (v - 5) ** 2 + 0.5 * g0 * max(v - t0, 0) ** 2 + 0.5 * g1 * min(v - t1, 0) ** 2

@@ -183,7 +183,7 @@ def test_a_commit_refused_by_one_problem_writes_no_problem():
         batch.update_multipliers({"a": torch.ones(3, 1), "b": torch.ones(3, 4)})
     assert [a.outer_iteration for a in batch] == [0, 0, 0]
     for alm in batch:
-        assert alm._reference is None and alm.penalty("b") == 5.0  # the default, no row factor yet
+        assert alm._settled is None and alm.penalty("b") == 5.0  # the default, no row factor yet
         with pytest.raises(RuntimeError, match="shape is not known yet"):
             alm.multipliers("b")
     batch = Batch([undeclared(), undeclared()])  # and the same update goes through without the overflow
@@ -215,7 +215,7 @@ def test_warnings_made_errors_come_after_every_problem_is_written():
         quiet.update_multipliers(case7_residuals(torch.stack(twins).detach() + 1))
     for a, b in zip(batch, quiet, strict=True):
         assert a.outer_iteration == b.outer_iteration == 1
-        assert a._progress.warned == b._progress.warned == {"gradients"}
+        assert a._state.progress.warned == b._state.progress.warned == {"gradients"}
         assert torch.equal(a.multipliers("high"), b.multipliers("high"))
     # one StagedALM alone: the same (its update is written whole before the warning is raised)
     x = torch.zeros(3, requires_grad=True)
@@ -224,7 +224,7 @@ def test_warnings_made_errors_come_after_every_problem_is_written():
         warnings.simplefilter("error")
         with pytest.raises(RuntimeWarning, match="no gradients"):
             alone.update_multipliers({"high": torch.ones(1)})
-    assert alone.outer_iteration == 1 and alone._progress.warned == {"gradients"}
+    assert alone.outer_iteration == 1 and alone._state.progress.warned == {"gradients"}
 
 
 def test_construction_refuses_shared_state_and_mismatched_problems():
@@ -332,7 +332,7 @@ def test_a_refused_load_leaves_a_fresh_batch_fresh():
     fresh = Batch([undeclared(), undeclared()])
     with pytest.raises(ValueError, match=r"^problem 1: "):
         fresh.load_state_dict(saved)
-    assert [a.outer_iteration for a in fresh] == [0, 0] and all(a._reference is None for a in fresh)
+    assert [a.outer_iteration for a in fresh] == [0, 0] and all(a._settled is None for a in fresh)
     fresh.update_multipliers({"a": torch.ones(2, 2), "b": torch.ones(2, 3)})  # its own shapes still go
     assert fresh[0].multipliers("a").shape == (2,)
 

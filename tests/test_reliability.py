@@ -465,7 +465,7 @@ def test_integer_schedules_that_outgrow_floats_name_the_block():
     with pytest.raises(ValueError, match=r"block 'a'.*i=1024"):
         alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,),
                               penalty=lambda i: 2**i)], check_schedules=False)  # fmt: skip
-        alm._penalties_at(1024)
+        alm._problem.penalties_at(1024)
     with pytest.warns(schedules.ScheduleWarning, match="'a'"):
         HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 2**i)])
 

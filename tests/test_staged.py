@@ -757,7 +757,7 @@ def test_a_checkpoint_mid_window_resumes_exactly():
     assert 1 in full.calm, full.stage_ends  # ended on a calm window
     end = full.stage_ends[1]
     half, x_half = run(end - 2)
-    assert half.stage == 1 and len(half._progress.window) >= 2
+    assert half.stage == 1 and len(half._state.progress.window) >= 2
     resumed, _ = run(30 - (end - 2), (half.state_dict(), x_half))
     assert resumed.stage_ends == full.stage_ends and resumed.calm == full.calm
     assert torch.equal(resumed.shift("b1"), full.shift("b1"))
@@ -767,4 +767,4 @@ def test_a_checkpoint_mid_window_resumes_exactly():
     fresh, _ = run(0)
     with pytest.raises(ValueError, match="window entries must give one estimate table per block"):
         fresh.load_state_dict(state)
-    assert fresh.outer_iteration == 0 and fresh.stage == 0 and not fresh._progress.window
+    assert fresh.outer_iteration == 0 and fresh.stage == 0 and not fresh._state.progress.window

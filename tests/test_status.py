@@ -221,7 +221,7 @@ def _histories(seq):
     alm, out = _fed([])[0], []
     for r in seq:
         _fed([r], alm)
-        out.append(alm._state.history[0])
+        out.append(alm._outer.history[0])
     return out
 
 
