@@ -5,10 +5,11 @@ priorities and their own penalty schedules; the iterates converge to the
 lexicographic closest-feasible problem.
 """
 
-from . import cones, functional, schedules
+from . import cones, functional, method, schedules
 from .alm import HierarchicalALM
 from .batch import Batch, BatchReport, BatchUpdate
 from .block import ConstraintBlock
+from .method import IALM
 from .report import BlockReport, LevelReport, Report
 from .schedules import ScheduleWarning
 from .staged import StagedALM
@@ -23,6 +24,7 @@ __all__ = [
     "BlockReport",
     "ConstraintBlock",
     "HierarchicalALM",
+    "IALM",
     "LevelReport",
     "OuterUpdate",
     "Report",
@@ -31,5 +33,6 @@ __all__ = [
     "__version__",
     "cones",
     "functional",
+    "method",
     "schedules",
 ]

@@ -10,7 +10,7 @@ import sys
 
 from torch import Tensor
 
-__all__ = ["caller_level", "finite_real", "flag", "nonnegative_int", "positive_finite", "positive_int"]
+__all__ = ["bounded_int", "caller_level", "finite_real", "flag", "nonnegative_int", "positive_finite", "positive_int"]
 
 _PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
 
@@ -73,6 +73,22 @@ def positive_int(value: object, what: str) -> int:
     if number < 1:
         raise ValueError(f"{what} must be a positive int, got {number}")
     return number
+
+
+def bounded_int(value: object, what: str, lo: int, hi: int | None = None) -> int:
+    """``value`` as an int, checked integral (not a bool) and in ``[lo, hi]`` (``hi=None``: ``>= lo``).
+
+    Raises:
+        ValueError: naming ``what`` and the range (a value of another type too: the range is what to give).
+    """
+    want = f"an int >= {lo}" if hi is None else f"an int in [{lo}, {hi}]"
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, numbers.Integral)
+        or not lo <= value <= (value if hi is None else hi)
+    ):
+        raise ValueError(f"{what} must be {want}, got {value!r}")
+    return int(value)
 
 
 def caller_level() -> int:

@@ -15,38 +15,27 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterable, Mapping
-from dataclasses import replace
-from functools import partial, reduce
+from functools import partial
 from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
-from ._checks import caller_level, flag, nonnegative_int, positive_finite
+from . import plan as plans
+from ._checks import flag, positive_finite
 from .block import ConstraintBlock
-from .checkpoint import (
-    FORMAT_VERSION,
-    check_optimizer_groups,
-    dump_history,
-    load_figures,
-    load_history,
-    load_verdicts,
-    mismatches,
-    upgrade,
-)
+from .checkpoint import FORMAT_VERSION, dump_outer
 from .distributed import sync_for
 from .method import IALM, Method, View
-from .plan import KEEP, Plan
-from .problem import Problem, Settled
-from .report import Report, RowStats, build
-from .residuals import Residual, Rows, check_values, table_shape
-from .schedules import Schedule, ScheduleWarning, check_hierarchy
+from .problem import Problem
+from .report import Report, build
+from .residuals import Residual, Rows, check_values
+from .schedules import ScheduleWarning, check_hierarchy
 from .state import OuterState, Penalties
 from .stopping import grad_sq_norm
-from .tables import Tables, Write
-from .update import ChunkResult, Chunks, Note, OuterUpdate
-from .weights import level_rates, table_rows
+from .tables import Tables
+from .update import Note, OuterUpdate
 from .wrapped import WrappedOptimizer
 
 __all__ = ["HierarchicalALM"]
@@ -135,13 +124,13 @@ class HierarchicalALM(WrappedOptimizer):
         self._version, self._settled, self._outer = 0, None, OuterState()
         self._state = self._method.initial(problem)
         self._gradient: Tensor | None = None  # the squared gradient norm at the last step, if the method observes it
-        plan = self._plan_start(multipliers or {})
-        self._apply(plan)
+        start = plans.start(self._now(), multipliers or {})
+        self._apply(start)
         if check_schedules:
             levels = [[(n, problem.given[n]) for n in level] for level in problem.levels]
             for msg in check_hierarchy(levels):
                 warnings.warn(msg, ScheduleWarning, stacklevel=2)
-        _warn(plan.settled)
+        plans.warn(start.settled)
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -178,17 +167,16 @@ class HierarchicalALM(WrappedOptimizer):
         """Move the multiplier tables (not the parameters) to ``device``; returns ``self``."""
         torch.empty(0, device=device)  # an unavailable device fails here, before anything moved
         device = torch.device(device)
-        self._apply(Plan(self._version, device=device, outer=self._outer.to(device),
-                         method=self._method.to(self._state, device)))  # fmt: skip
+        self._apply(plans.Plan(self._version, device=device, outer=self._outer.to(device),
+                              method=self._method.to(self._state, device)))  # fmt: skip
         return self
 
     def __repr__(self) -> str:
-        blocks = ", ".join(
-            f"{n}(level={self._problem.level_of[n]}, {b.cone!r}, penalty={self._schedules()[n]!r})"
-            for n, b in self._problem.blocks.items()
-        )
-        return f"{type(self).__name__}(outer_iteration={self.outer_iteration}, blocks=[{blocks}], " \
-               f"optimizer={self.optimizer!r})"  # fmt: skip
+        schedules = self._now().view.schedules()
+        blocks = ", ".join(f"{n}(level={self._problem.level_of[n]}, {b.cone!r}, penalty={schedules[n]!r})"
+                           for n, b in self._problem.blocks.items())  # fmt: skip
+        name, i = type(self).__name__, self.outer_iteration
+        return f"{name}(outer_iteration={i}, blocks=[{blocks}], optimizer={self.optimizer!r})"
 
     def __getstate__(self) -> dict[str, Any]:
         """Everything but the hooks (as for a torch optimizer: a copy starts without them) and the process group."""
@@ -241,8 +229,8 @@ class HierarchicalALM(WrappedOptimizer):
             for name, rows in parsed.items():
                 check_values(self._problem.blocks[name], rows)
         if self._settled is None:  # the weights settle the first time every shape is known
-            self._apply(self._plan_settle(parsed))
-        view, method, state, problem = self._view(), self._method, self._state, self._problem
+            self._apply(plans.settle(self._now(), parsed))
+        view, method, state, problem = self._now().view, self._method, self._state, self._problem
         total = method.objective_term(view, state, objective.reshape(()))
         for name, rows in parsed.items():
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
@@ -269,8 +257,8 @@ class HierarchicalALM(WrappedOptimizer):
         Nothing is written if a chunk fails, a block was never given, or a row
         is given twice.
         """
-        parse = partial(self._parse, require_all=False)
-        return OuterUpdate(self._problem.blocks, parse, self._evaluate_update, self._plan_update, self._apply,
+        parse, evaluate = partial(self._parse, require_all=False), lambda n, r: plans.evaluate(self._now(), n, r)
+        return OuterUpdate(self._problem.blocks, parse, evaluate, lambda c: plans.update(self._now(), c), self._apply,
                            self._sync is not None, version=lambda: self._version)  # fmt: skip
 
     def report(self, residuals: Mapping[str, Residual] | None = None) -> Report:
@@ -284,7 +272,7 @@ class HierarchicalALM(WrappedOptimizer):
                 history of the updates (:mod:`lexalm.status`), not from one set of
                 figures.
         """
-        view, problem = self._view(), self._problem
+        view, problem = self._now().view, self._problem
         figures, source = self._outer.figures, "last update"
         if residuals is not None:
             figures, source = {}, "residuals"
@@ -306,20 +294,18 @@ class HierarchicalALM(WrappedOptimizer):
         """
         for pre_hook in self._optimizer_state_dict_pre_hooks.values():
             pre_hook(self)
-        outer, tables, method = self._outer, self._tables, self._method
+        now, outer, method = self._now(), self._outer, self._method
         state_dict = {
             "format_version": FORMAT_VERSION,
             "method": type(self).__name__,
             "outer_iteration": outer.iteration,
             "optimizer": self.optimizer.state_dict(),
-            "blocks": self._records(outer.iteration, self._schedules()),
-            "multipliers": tables.dump("multipliers"),
-            "last_update": {n: {"figures": s.values.clone(), "rows": s.rows} for n, s in outer.figures.items()},
-            "history": [dump_history(h) for h in outer.history],
-            "verdicts": list(outer.verdicts),
+            "blocks": now.records(outer.iteration, now.view.schedules()),
+            "multipliers": self._tables.dump("multipliers"),
+            **dump_outer(outer),
         }
         if method.key is not None:
-            state_dict[method.key] = {**method.dump(self._state), **{k: tables.dump(k) for k in method.tables}}
+            state_dict[method.key] = {**method.dump(self._state), **{k: self._tables.dump(k) for k in method.tables}}
         for post_hook in self._optimizer_state_dict_post_hooks.values():
             state_dict = post_hook(self, state_dict) or state_dict
         return state_dict
@@ -335,137 +321,11 @@ class HierarchicalALM(WrappedOptimizer):
         self._apply(self._plan_load(state_dict))
         self._loaded()
 
-    # ------------------------------------------------------------------ plans: every check, nothing written
-    def _plan_start(self, multipliers: Mapping[str, Tensor]) -> Plan:
-        """A new ALM's: the weights if every shape is declared, the initial multipliers, the penalties at 0."""
-        tables, problem = self._tables, self._problem
-        writes = []
-        for n, lam in multipliers.items():
-            shape = tables.table("multipliers", problem.known(n)).shape
-            if shape is None:
-                raise ValueError(f"block {n!r}: initial multipliers need a declared shape=")
-            if not isinstance(lam, Tensor) or tuple(lam.shape) != shape:
-                raise ValueError(f"block {n!r}: initial multipliers must be a tensor of shape {shape}")
-            checked = tables.table("multipliers", n).check(lam, "initial multipliers", check_sign=True)
-            writes.append(Write.load("multipliers", n, checked))
-        settled = problem.settle(tables.shapes())
-        penalties = self._in_force(self._state, 0, settled)
-        return Plan(self._version, settled=settled, writes=tuple(writes), penalties=penalties)
-
-    def _plan_settle(self, parsed: Mapping[str, Rows]) -> Plan:
-        """A first :meth:`lagrangian`'s: the tables' shapes, the weights and the penalties they imply."""
-        shapes = {n: parsed[n].shape if n in parsed else s for n, s in self._tables.shapes().items()}
-        settled = self._problem.settle(shapes)
-        _warn(settled)  # before any write (the tables' shapes too): an error changes nothing
-        writes = tuple(Write.allocate("multipliers", n, rows.shape) for n, rows in parsed.items())
-        penalties = self._in_force(self._state, self.outer_iteration, settled) if settled else None
-        return Plan(self._version, settled=settled, writes=writes, penalties=penalties)
-
-    def _plan_update(self, chunks: Chunks) -> Plan:
-        """Every check of an outer update, and what it writes: the multipliers, the outer state, the method's
-        state and writes, the penalties of the next inner loop.
-
-        Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
-        blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
-        """
-        problem, tables, sync = self._problem, self._tables, self._sync
-        missing = [n for n in problem.blocks if n not in chunks.names()]
-        if missing:
-            raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
-        self._check_shapes(chunks.shapes)
-        shapes = {n: s or chunks.shapes.get(n) for n, s in tables.shapes().items()}
-        settled = problem.settle(shapes) if self._settled is None else None
-        results = {n: list(c) for n, c in chunks.results.items()}
-        shared: dict[str, Tensor] = {}  # under a process group: indexed blocks' new tables, all ranks' rows in them
-        if sync is not None:
-            sync.check_same(sorted((n, chunks.shapes[n], n in chunks.pending) for n in chunks.names()))
-            view = self._view()
-            for name, rows in chunks.pending.items():
-                rows = rows.with_values(sync.mean_(rows.values))
-                results.setdefault(name, []).append(self._method.evaluate(view, self._state, name, rows))
-        figures = {n: reduce(RowStats.merge, (c.stats for c in chunk)) for n, chunk in results.items()}
-        if sync is not None:
-            for name, chunk in results.items():
-                if name not in chunks.pending:  # a dense block's are the same on every rank already
-                    shared[name] = sync.share_rows(self._table_or_zeros(name, chunks.shapes[name]),
-                                                   [(c.index, c.multipliers) for c in chunk], name)  # fmt: skip
-                    figures[name] = sync.reduce_stats(figures[name])
-        rows = {n: table_rows(b, chunks.shapes[n]) for n, b in problem.blocks.items()}
-        rates = level_rates(problem.levels, problem.blocks, self._penalties.values, rows)
-        outer = self._outer.advanced(figures, problem.levels, rates, self.feasibility_tol)
-        writes = [w for n, chunk in results.items() for w in (
-            Write.allocate("multipliers", n, chunks.shapes[n]),
-            *([Write.rows("multipliers", n, None, shared[n])] if n in shared else
-              [Write.rows("multipliers", n, c.index, c.multipliers) for c in chunk]))]  # fmt: skip
-        view = replace(self._view(), tables=tables.preview(writes), outer=outer, settled=self._settled or settled)
-        advance = self._method.advance(view, self._state, results, self._gradient)
-        penalties = self._in_force(advance.state, outer.iteration, settled)
-        _warn(settled)  # before the writes: an error changes nothing
-        return Plan(self._version, shapes=dict(chunks.shapes), settled=settled, writes=(*writes, *advance.writes),
-                    outer=outer, method=advance.state, penalties=penalties, inner=True,
-                    notes=advance.notes)  # fmt: skip
-
-    def _plan_load(self, state_dict: Mapping[str, Any]) -> Plan:
-        """The load's pre-hooks and every check of a state dict; what it writes (nothing written here)."""
-        for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
-            state_dict = pre_hook(self, state_dict) or state_dict
-        cls, problem, tables, method = type(self).__name__, self._problem, self._tables, self._method
-        if not isinstance(state_dict, Mapping) or "format_version" not in state_dict:
-            raise ValueError(f"not a {cls} state dict (no 'format_version')")
-        if state_dict.get("method", cls) != cls:
-            raise ValueError(f"the state dict was written by a {state_dict['method']}; this is a {cls}")
-        version = state_dict["format_version"]
-        if version not in (1, FORMAT_VERSION):
-            raise ValueError(f"state dict format version {version!r}; this lexalm reads versions 1 and "
-                             f"{FORMAT_VERSION}")  # fmt: skip
-        try:
-            i = nonnegative_int(state_dict.get("outer_iteration"), "state dict outer_iteration")
-        except TypeError as err:
-            raise ValueError(str(err)) from None
-        given = state_dict.get("multipliers")
-        shapes = {  # where this ALM has not seen a residual yet, the shapes the state dict holds
-            n: s or (tuple(given[n].shape) if isinstance(given, Mapping) and isinstance(given.get(n), Tensor) else None)
-            for n, s in tables.shapes().items()
-        }
-        settled = problem.settle(shapes) if self._settled is None else None
-        schedules = settled.schedules if settled else self._schedules()
-        ours = self._records(i, schedules)
-        state = upgrade(state_dict, ours) if version == 1 else state_dict
-        lacks = {"method", "optimizer", "blocks", "multipliers", "last_update"} - set(state)
-        if lacks:
-            raise ValueError(f"state dict lacks {sorted(lacks)}")
-        if state["method"] != cls:
-            raise ValueError(f"the state dict was written by a {state['method']}; this is a {cls}")
-        problems = mismatches(state["blocks"], ours)
-        if problems:
-            raise ValueError(f"the state dict is of another problem than this {cls}'s: " + "; ".join(problems))
-        if not isinstance(state["multipliers"], Mapping) or not isinstance(state["optimizer"], Mapping):
-            raise ValueError("state dict 'multipliers' and 'optimizer' must be mappings")
-        checked = {("multipliers", n): c for n, c in tables.check("multipliers", state["multipliers"],
-                                                                  check_sign=True).items()}  # fmt: skip
-        figures = load_figures(state["last_update"], problem.blocks, tables.shapes(), self._device)
-        outer = OuterState(i, figures, load_history(state.get("history"), len(problem.levels), i),
-                           load_verdicts(state.get("verdicts"), len(problem.levels)))  # fmt: skip
-        method_state = KEEP
-        if method.key is not None:
-            entry = state.get(method.key)
-            if not isinstance(entry, Mapping) or not set(method.tables) <= set(entry):
-                raise ValueError(f"not a {cls} state dict (no complete {method.key!r} entry)")
-            view = replace(self._view(), outer=outer, settled=self._settled or settled)
-            method_state = method.check_saved(view, entry, state)
-            for kind in method.tables:
-                checked.update({(kind, n): c for n, c in tables.check(kind, entry[kind]).items()})
-        penalties = self._in_force(self._state if method_state is KEEP else method_state, i, settled)
-        check_optimizer_groups(self.optimizer, state["optimizer"])  # what torch's load would refuse, before it
-        _warn(settled)  # before the writes: an error changes nothing
-        writes = tuple(Write.load(kind, n, c) for (kind, n), c in checked.items())
-        return Plan(self._version, optimizer=state["optimizer"], settled=settled, writes=writes, outer=outer,
-                    method=method_state, penalties=penalties, inner=True)  # fmt: skip
-
     # ------------------------------------------------------------------ the one writer
-    def _apply(self, plan: Plan) -> list[Note]:
-        """Write a checked plan, in this order: the base optimizer's state, the device, the weights, the tables, the
-        outer state, the method's state, the penalties in force. Returns the warnings to give after the writes.
+    def _apply(self, plan: plans.Plan) -> list[Note]:
+        """Write a checked plan (:mod:`lexalm.plan`), in this order: the base optimizer's state, the device, the
+        weights, the tables, the outer state, the method's state, the penalties in force. Returns the warnings to
+        give after the writes.
 
         Raises:
             RuntimeError, ValueError: before any write, where the ALM changed since the plan was made (another
@@ -474,7 +334,7 @@ class HierarchicalALM(WrappedOptimizer):
         if plan.version != self._version:
             raise RuntimeError("the ALM changed since this plan was made (another update was committed, or a state "
                                "dict loaded); nothing was written")  # fmt: skip
-        self._check_shapes(plan.shapes)
+        self._tables.check_shapes(plan.shapes)
         if plan.optimizer is not None:
             self.optimizer.load_state_dict(plan.optimizer)
         if plan.device is not None:
@@ -486,7 +346,7 @@ class HierarchicalALM(WrappedOptimizer):
         self._tables.apply(plan.writes)
         if plan.outer is not None:
             self._outer, self._version = plan.outer, self._version + 1
-        if plan.method is not KEEP:
+        if plan.method is not plans.KEEP:
             self._state = plan.method
         if plan.penalties is not None:
             self._penalties.set(plan.penalties)
@@ -499,10 +359,13 @@ class HierarchicalALM(WrappedOptimizer):
         for post_hook in self._optimizer_load_state_dict_post_hooks.values():
             post_hook(self)
 
-    # ------------------------------------------------------------------ internals (reading)
-    def _view(self) -> View:
-        return View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
+    # ------------------------------------------------------------------ reading
+    def _now(self) -> plans.Now:
+        """The ALM as it stands, read-only: what plans are made from."""
+        view = View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
                     self.feasibility_tol, self._device, self._parameters)  # fmt: skip
+        return plans.Now(view, self._tables, self._method, self._state, self._version, self._gradient, self._sync,
+                        self.optimizer, type(self).__name__)  # fmt: skip
 
     def _parameters(self) -> list[Tensor]:
         return [p for g in self.optimizer.param_groups for p in g["params"]]
@@ -510,51 +373,8 @@ class HierarchicalALM(WrappedOptimizer):
     def _parse(self, residuals: Mapping[str, Residual], require_all: bool = True) -> dict[str, Rows]:
         return self._problem.parse(residuals, self._tables.shapes(), self._device, require_all)
 
-    def _schedules(self) -> Mapping[str, Schedule]:
-        """The schedules in use: the settled ones, or as given before every shape is known."""
-        return self._settled.schedules if self._settled is not None else self._problem.given
-
-    def _in_force(self, state: Any, i: int, settled: Settled | None) -> dict[str, float]:
-        """The method's penalties at outer iteration ``i`` (with ``settled``'s schedules where it settles now)."""
-        schedules = settled.schedules if settled is not None else self._schedules()
-        return self._method.in_force(state, self._problem.penalties_at(i, schedules))
-
-    def _records(self, i: int, schedules: Mapping[str, Schedule]) -> dict[str, dict[str, Any]]:
-        """What a checkpoint at outer iteration ``i`` says of each block (its penalty by the schedules)."""
-        return self._problem.records(self._problem.penalties_at(i, schedules), self._tables.shapes())
-
-    def _check_shapes(self, shapes: Mapping[str, tuple[int, ...]]) -> None:
-        """An update's residuals have the shapes the tables have (a first :meth:`lagrangian` may have set one since
-        the update began)."""
-        for name, shape in shapes.items():
-            known = self._tables.table("multipliers", name).shape
-            if known is not None and tuple(shape) != known:
-                raise ValueError(
-                    f"block {name!r}: this outer update's residual has shape {tuple(shape)}, the block's is {known} "
-                    "(set by a residual given since the update began); nothing was written"
-                )
-
-    def _table_or_zeros(self, name: str, shape: tuple[int, ...]) -> Tensor:
-        values = self._tables.table("multipliers", name).values
-        if values is not None:
-            return values
-        block = self._problem.blocks[name]
-        return torch.zeros(table_shape(block, shape), dtype=block.dtype, device=self._device)
-
-    def _evaluate_update(self, name: str, rows: Rows) -> ChunkResult:
-        """The method's evaluation of a chunk for an outer update: new multipliers that overflow are an error."""
-        result = self._method.evaluate(self._view(), self._state, name, rows)
-        if not bool(torch.isfinite(result.multipliers).all()):
-            dtype = self._problem.blocks[name].dtype
-            raise ValueError(
-                f"block {name!r}: the multiplier update at outer iteration i={self.outer_iteration} overflows "
-                f"{dtype} (penalty {self._penalties.values[name]:g}, largest residual "
-                f"{float(rows.values.abs().max()):g}); nothing was written"
-            )
-        return result
-
-
-def _warn(settled: Settled | None) -> None:
-    """Warn of a settling's inversions, at the user's line."""
-    for msg in settled.inverted if settled else ():
-        warnings.warn(msg, ScheduleWarning, stacklevel=caller_level())
+    def _plan_load(self, state_dict: Mapping[str, Any]) -> plans.Plan:
+        """The load's pre-hooks, then every check of the state dict (:func:`lexalm.plan.load`); nothing written."""
+        for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
+            state_dict = pre_hook(self, state_dict) or state_dict
+        return plans.load(self._now(), state_dict)

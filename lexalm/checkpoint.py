@@ -16,15 +16,17 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from ._checks import nonnegative_int
 from .block import ConstraintBlock
 from .cones import ConvexSet
 from .report import RowStats
+from .state import OuterState
 from .status import VERDICTS, Point
 from .weights import table_rows
 
@@ -34,10 +36,13 @@ __all__ = [
     "check_optimizer_groups",
     "cone_record",
     "dump_history",
+    "dump_outer",
     "load_figures",
     "load_history",
+    "load_outer",
     "load_verdicts",
     "mismatches",
+    "read",
     "upgrade",
 ]
 
@@ -244,3 +249,63 @@ def check_optimizer_groups(optimizer: torch.optim.Optimizer, saved: Mapping[str,
     if theirs != ours:
         raise ValueError(f"state dict 'optimizer' has parameter groups of {theirs} parameters, this optimizer's have "
                          f"{ours}")  # fmt: skip
+
+
+def read(
+    state_dict: object, cls: str, records: Callable[[int], Mapping[str, Mapping[str, Any]]]
+) -> tuple[int, dict[str, Any]]:
+    """A state dict's outer iteration and its body in the current format, checked against the ALM's class ``cls``
+    and its block records at that iteration (``records(i)``); writes nothing.
+
+    Raises:
+        ValueError: not a state dict of this class, an unknown format, a malformed counter, missing entries, or
+            another problem (every difference named, :func:`mismatches`).
+    """
+    if not isinstance(state_dict, Mapping) or "format_version" not in state_dict:
+        raise ValueError(f"not a {cls} state dict (no 'format_version')")
+    if state_dict.get("method", cls) != cls:
+        raise ValueError(f"the state dict was written by a {state_dict['method']}; this is a {cls}")
+    version = state_dict["format_version"]
+    if version not in (1, FORMAT_VERSION):
+        raise ValueError(f"state dict format version {version!r}; this lexalm reads versions 1 and {FORMAT_VERSION}")
+    try:
+        i = nonnegative_int(state_dict.get("outer_iteration"), "state dict outer_iteration")
+    except TypeError as err:
+        raise ValueError(str(err)) from None
+    ours = records(i)
+    state = upgrade(state_dict, ours) if version == 1 else dict(state_dict)
+    lacks = {"method", "optimizer", "blocks", "multipliers", "last_update"} - set(state)
+    if lacks:
+        raise ValueError(f"state dict lacks {sorted(lacks)}")
+    if state["method"] != cls:
+        raise ValueError(f"the state dict was written by a {state['method']}; this is a {cls}")
+    problems = mismatches(state["blocks"], ours)
+    if problems:
+        raise ValueError(f"the state dict is of another problem than this {cls}'s: " + "; ".join(problems))
+    if not isinstance(state["multipliers"], Mapping) or not isinstance(state["optimizer"], Mapping):
+        raise ValueError("state dict 'multipliers' and 'optimizer' must be mappings")
+    return i, state
+
+
+def dump_outer(outer: OuterState) -> dict[str, Any]:
+    """The outer state's entries of a state dict (the counter besides)."""
+    return {
+        "last_update": {n: {"figures": s.values.clone(), "rows": s.rows} for n, s in outer.figures.items()},
+        "history": [dump_history(h) for h in outer.history],
+        "verdicts": list(outer.verdicts),
+    }
+
+
+def load_outer(
+    state: Mapping[str, Any],
+    i: int,
+    blocks: Mapping[str, ConstraintBlock],
+    levels: int,
+    shapes: Mapping[str, tuple[int, ...] | None],
+    device: torch.device,
+) -> OuterState:
+    """The outer state at outer iteration ``i`` from a state dict's entries, checked (:func:`load_figures`,
+    :func:`load_history`, :func:`load_verdicts`)."""
+    figures = load_figures(state["last_update"], blocks, shapes, device)
+    return OuterState(i, figures, load_history(state.get("history"), levels, i), load_verdicts(state.get("verdicts"),
+                                                                                                 levels))  # fmt: skip

@@ -29,12 +29,15 @@ that raises before a collective leaves the others waiting until then.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 
 import torch
 import torch.distributed as dist
 from torch import Tensor
 
 from .report import NORMS, RowStats
+from .residuals import Rows
+from .update import ChunkResult, Chunks, figures
 
 __all__ = ["Sync", "resolve", "sync_for"]
 
@@ -71,6 +74,31 @@ class Sync:
                     f"ranks disagree on an outer update: rank 0 gives {first[0]}, rank {rank} gives {first[1]} "
                     "(every rank must give the same blocks with the same shapes)"
                 )
+
+    def outer_update(
+        self,
+        chunks: Chunks,
+        evaluate: Callable[[str, Rows], ChunkResult],
+        current: Callable[[str, tuple[int, ...]], Tensor],
+    ) -> tuple[dict[str, list[ChunkResult]], dict[str, RowStats], dict[str, Tensor]]:
+        """An outer update's chunks made every rank's: the ranks checked to give the same blocks, dense residuals
+        averaged and evaluated (``evaluate``), indexed blocks' new tables (from ``current(name, shape)``, the
+        multipliers as they stand) with every rank's rows, and the figures reduced.
+
+        Returns:
+            Each block's chunk results, its figures, and the new tables of indexed blocks.
+        """
+        self.check_same(sorted((n, chunks.shapes[n], n in chunks.pending) for n in chunks.names()))
+        results = {n: list(c) for n, c in chunks.results.items()}
+        for name, rows in chunks.pending.items():
+            results.setdefault(name, []).append(evaluate(name, rows.with_values(self.mean_(rows.values))))
+        stats, shared = figures(results), {}
+        for name, chunk in results.items():
+            if name not in chunks.pending:  # a dense block's are the same on every rank already
+                pairs = [(c.index, c.multipliers) for c in chunk]
+                shared[name] = self.share_rows(current(name, chunks.shapes[name]), pairs, name)  # type: ignore
+                stats[name] = self.reduce_stats(stats[name])
+        return results, stats, shared
 
     def share_rows(self, values: Tensor, chunks: list[tuple[Tensor, Tensor]], name: str) -> Tensor:
         """The table after every rank writes its ``(index, new)`` rows: one all-reduce of the changes.

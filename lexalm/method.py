@@ -33,6 +33,7 @@ from . import functional as F
 from .problem import Problem, Settled
 from .report import RowStats
 from .residuals import Rows
+from .schedules import Schedule
 from .state import Decision, OuterState, Penalties
 from .tables import TablesView, Write
 from .update import ChunkResult, Note
@@ -65,6 +66,10 @@ class View:
     feasibility_tol: float
     device: torch.device
     parameters: Callable[[], list[Tensor]]
+
+    def schedules(self) -> Mapping[str, Schedule]:
+        """The schedules in use: the settled ones, or as given before every shape is known."""
+        return self.settled.schedules if self.settled is not None else self.problem.given
 
 
 @dataclass(frozen=True)

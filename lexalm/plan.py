@@ -1,28 +1,41 @@
-"""Plan: everything one change of an ALM's state writes, checked before any of it is written.
+"""Plans: everything one change of an ALM's state writes, checked and computed before any of it is written.
 
 An outer update, a load, the first :meth:`~lexalm.HierarchicalALM.lagrangian`'s settling of the
-weights, the initial multipliers and a move to another device are each planned first: every
-check runs and every value is computed (a method's own writes included) into a frozen
-:class:`Plan`. Then :meth:`HierarchicalALM._apply <lexalm.HierarchicalALM._apply>`, the only code
-that writes an ALM's state, writes it in one order. An error while planning leaves the ALM as
-it was; applying raises only where the ALM changed since the plan was made (its ``version``,
-or a table's shape set since by a :meth:`~lexalm.HierarchicalALM.lagrangian`).
+weights, the initial multipliers and a move to another device are each planned first, by the
+pure functions here (:func:`start`, :func:`settle`, :func:`update`, :func:`load`) from a
+:class:`Now` (the ALM as it stands, read-only): every check runs and every value is computed,
+the method's own writes included, into a frozen :class:`Plan`. Then
+:meth:`HierarchicalALM._apply <lexalm.HierarchicalALM._apply>`, the only code that writes an
+ALM's state, writes it in one order. An error while planning leaves the ALM as it was;
+applying raises only where the ALM changed since the plan was made (its ``version``, or a
+table's shape set since by a :meth:`~lexalm.HierarchicalALM.lagrangian`).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any
 
 import torch
+from torch import Tensor
+from torch.optim import Optimizer
 
+from ._checks import caller_level
+from .checkpoint import check_optimizer_groups, load_outer, read
+from .distributed import Sync
+from .method import Method, View
 from .problem import Settled
+from .residuals import Rows
+from .schedules import Schedule, ScheduleWarning
 from .state import OuterState
-from .tables import Write
-from .update import Note
+from .tables import Tables, Write
+from .update import ChunkResult, Chunks, Note, figures
+from .weights import level_rates, table_rows
 
-__all__ = ["KEEP", "Plan"]
+__all__ = ["KEEP", "Now", "Plan", "evaluate", "load", "settle", "start", "update"]
 
 KEEP: Any = type("Keep", (), {"__repr__": lambda self: "KEEP"})()
 """A plan's ``method`` when it leaves the method's state as it is (``None`` is a state)."""
@@ -57,3 +70,164 @@ class Plan:
     penalties: Mapping[str, float] | None = None
     inner: bool = False
     notes: tuple[Note, ...] = ()
+
+
+@dataclass(frozen=True)
+class Now:
+    """An ALM as it stands, for planning (read-only).
+
+    Attributes:
+        view: What its method reads (:class:`~lexalm.method.View`).
+        tables: Its tables (to check against and preview; never written here).
+        method: Its method, and ``state`` the method's state.
+        version: Its version (an update or a load advances it).
+        gradient: The squared gradient norm at the last step since the last update (a method that observes steps).
+        sync: Its process group's collectives, if any.
+        optimizer: The base optimizer.
+        name: The ALM's class name (state dicts record it).
+    """
+
+    view: View
+    tables: Tables
+    method: Method[Any]
+    state: Any
+    version: int
+    gradient: Tensor | None
+    sync: Sync | None
+    optimizer: Optimizer
+    name: str
+
+    def in_force(self, state: Any, i: int, settled: Settled | None) -> dict[str, float]:
+        """The method's penalties at outer iteration ``i`` with ``state`` (``settled``'s schedules where it settles
+        now)."""
+        schedules = settled.schedules if settled is not None else self.view.schedules()
+        return self.method.in_force(state, self.view.problem.penalties_at(i, schedules))
+
+    def records(self, i: int, schedules: Mapping[str, Schedule]) -> dict[str, dict[str, Any]]:
+        """What a checkpoint at outer iteration ``i`` says of each block (its penalty by ``schedules``)."""
+        problem = self.view.problem
+        return problem.records(problem.penalties_at(i, schedules), self.tables.shapes())
+
+
+def start(now: Now, multipliers: Mapping[str, Tensor]) -> Plan:
+    """A new ALM's: the weights if every shape is declared, the initial multipliers, the penalties at 0."""
+    settled = now.view.problem.settle(now.tables.shapes())
+    writes = now.tables.initial(multipliers)
+    return Plan(now.version, settled=settled, writes=writes, penalties=now.in_force(now.state, 0, settled))
+
+
+def settle(now: Now, parsed: Mapping[str, Rows]) -> Plan:
+    """A first :meth:`~lexalm.HierarchicalALM.lagrangian`'s: the tables' shapes, the weights and the penalties they
+    imply."""
+    shapes = {n: parsed[n].shape if n in parsed else s for n, s in now.tables.shapes().items()}
+    settled = now.view.problem.settle(shapes)
+    warn(settled)  # before any write (the tables' shapes too): an error changes nothing
+    writes = tuple(Write.allocate("multipliers", n, rows.shape) for n, rows in parsed.items())
+    penalties = now.in_force(now.state, now.view.outer.iteration, settled) if settled else None
+    return Plan(now.version, settled=settled, writes=writes, penalties=penalties)
+
+
+def evaluate(now: Now, name: str, rows: Rows) -> ChunkResult:
+    """The method's evaluation of a chunk for an outer update: new multipliers that overflow are an error."""
+    result = now.method.evaluate(now.view, now.state, name, rows)
+    if not bool(torch.isfinite(result.multipliers).all()):
+        raise ValueError(
+            f"block {name!r}: the multiplier update at outer iteration i={now.view.outer.iteration} overflows "
+            f"{now.view.problem.blocks[name].dtype} (penalty {now.view.penalties.values[name]:g}, largest residual "
+            f"{float(rows.values.abs().max()):g}); nothing was written"
+        )
+    return result
+
+
+def update(now: Now, chunks: Chunks) -> Plan:
+    """Every check of an outer update, and what it writes: the multipliers, the outer state, the method's state and
+    writes, the penalties of the next inner loop.
+
+    Under ``torch.distributed`` (see :mod:`lexalm.distributed`) the ranks first check that they give the same
+    blocks, dense residuals are averaged, and indexed rows reach every rank; every check comes before any write.
+    """
+    view, method, tables = now.view, now.method, now.tables
+    problem = view.problem
+    missing = [n for n in problem.blocks if n not in chunks.names()]
+    if missing:
+        raise KeyError(f"missing block(s) {missing}: never given in this outer update; nothing was written")
+    tables.check_shapes(chunks.shapes)
+    shapes = {n: s or chunks.shapes.get(n) for n, s in tables.shapes().items()}
+    settled = problem.settle(shapes) if view.settled is None else None
+    if now.sync is None:
+        results = {n: list(c) for n, c in chunks.results.items()}
+        stats, shared = figures(results), {}
+    else:  # every rank's rows (dense residuals averaged)
+        step = partial(method.evaluate, view, now.state)
+        results, stats, shared = now.sync.outer_update(chunks, step, tables.current)
+    rows = {n: table_rows(b, chunks.shapes[n]) for n, b in problem.blocks.items()}
+    rates = level_rates(problem.levels, problem.blocks, view.penalties.values, rows)
+    outer = view.outer.advanced(stats, problem.levels, rates, view.feasibility_tol)
+    writes = _multiplier_writes(results, chunks.shapes, shared)
+    after = replace(view, tables=tables.preview(writes), outer=outer, settled=view.settled or settled)
+    advance = method.advance(after, now.state, results, now.gradient)
+    penalties = now.in_force(advance.state, outer.iteration, settled)
+    warn(settled)  # before the writes: an error changes nothing
+    return Plan(now.version, shapes=dict(chunks.shapes), settled=settled, writes=(*writes, *advance.writes),
+                outer=outer, method=advance.state, penalties=penalties, inner=True, notes=advance.notes)  # fmt: skip
+
+
+def load(now: Now, state_dict: Mapping[str, Any]) -> Plan:
+    """Every check of a state dict, and what loading it writes (the load's pre-hooks have run)."""
+    view, tables = now.view, now.tables
+    problem = view.problem
+    given = state_dict.get("multipliers") if isinstance(state_dict, Mapping) else None
+    shapes = {  # where this ALM has not seen a residual yet, the shapes the state dict holds
+        n: s or (tuple(given[n].shape) if isinstance(given, Mapping) and isinstance(given.get(n), Tensor) else None)
+        for n, s in tables.shapes().items()
+    }
+    settled = problem.settle(shapes) if view.settled is None else None
+    schedules = settled.schedules if settled is not None else view.schedules()
+    i, state = read(state_dict, now.name, partial(now.records, schedules=schedules))
+    checked = tables.check("multipliers", state["multipliers"], check_sign=True)
+    writes = [Write.load("multipliers", n, c) for n, c in checked.items()]
+    outer = load_outer(state, i, problem.blocks, len(problem.levels), tables.shapes(), view.device)
+    method_state, more = _checked_method(now, state, outer, settled)
+    penalties = now.in_force(now.state if method_state is KEEP else method_state, i, settled)
+    check_optimizer_groups(now.optimizer, state["optimizer"])  # what torch's load would refuse, before it
+    warn(settled)  # before the writes: an error changes nothing
+    return Plan(now.version, optimizer=state["optimizer"], settled=settled, writes=(*writes, *more), outer=outer,
+                method=method_state, penalties=penalties, inner=True)  # fmt: skip
+
+
+def _checked_method(
+    now: Now, state: Mapping[str, Any], outer: OuterState, settled: Settled | None
+) -> tuple[Any, list[Write]]:
+    """The method's state and its tables' loads from a state dict's entry, checked (:data:`KEEP` for a method
+    without state)."""
+    method = now.method
+    if method.key is None:
+        return KEEP, []
+    entry = state.get(method.key)
+    if not isinstance(entry, Mapping) or not set(method.tables) <= set(entry):
+        raise ValueError(f"not a {now.name} state dict (no complete {method.key!r} entry)")
+    view = replace(now.view, outer=outer, settled=now.view.settled or settled)
+    method_state = method.check_saved(view, entry, state)
+    checked = [(kind, now.tables.check(kind, entry[kind])) for kind in method.tables]
+    return method_state, [Write.load(kind, n, c) for kind, tables in checked for n, c in tables.items()]
+
+
+def _multiplier_writes(
+    results: Mapping[str, list[ChunkResult]], shapes: Mapping[str, tuple[int, ...]], shared: Mapping[str, Tensor]
+) -> list[Write]:
+    """An update's writes of the multipliers: each block's table allocated, then its chunks' rows (under a process
+    group, an indexed block's whole table with every rank's rows)."""
+    writes = []
+    for name, chunks in results.items():
+        writes.append(Write.allocate("multipliers", name, shapes[name]))
+        if name in shared:
+            writes.append(Write.rows("multipliers", name, None, shared[name]))
+        else:
+            writes += [Write.rows("multipliers", name, c.index, c.multipliers) for c in chunks]
+    return writes
+
+
+def warn(settled: Settled | None) -> None:
+    """Warn of a settling's inversions, at the user's line."""
+    for msg in settled.inverted if settled else ():
+        warnings.warn(msg, ScheduleWarning, stacklevel=caller_level())

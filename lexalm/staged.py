@@ -68,7 +68,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import finite_real, positive_finite, positive_int
+from ._checks import bounded_int, finite_real, positive_finite, positive_int
 from .alm import HierarchicalALM
 from .block import ConstraintBlock
 from .cones import row_norms
@@ -297,9 +297,7 @@ class Stages:
         if self.objective_weight < 0:
             raise ValueError(f"objective_weight must be finite and >= 0, got {objective_weight!r}")
         self.tol, self.grad_tol = positive_finite(tol, "tol"), positive_finite(grad_tol, "grad_tol")
-        if isinstance(window, bool) or not isinstance(window, int) or window < 3:
-            raise ValueError(f"window must be an int >= 3, got {window!r}")
-        self.window, self.rtol = window, positive_finite(rtol, "rtol")
+        self.window, self.rtol = bounded_int(window, "window", 3), positive_finite(rtol, "rtol")
         bad = (f"max_stage_iterations must be a positive int, None or one of those per level, got "
                f"{max_stage_iterations!r}")  # fmt: skip
         if not (max_stage_iterations is None or isinstance(max_stage_iterations, int)) and (
@@ -604,8 +602,7 @@ class Stages:
         if not {"stage", "stage_ends"} <= set(saved):
             raise ValueError("not a StagedALM state dict (no complete 'stages' entry)")
         stage, ends = saved["stage"], saved["stage_ends"]
-        if isinstance(stage, bool) or not isinstance(stage, int) or not 0 <= stage <= levels:
-            raise ValueError(f"state dict stage must be an int in [0, {levels}], got {stage!r}")
+        stage = bounded_int(stage, "state dict stage", 0, levels)
         if not isinstance(ends, (list, tuple)) or len(ends) != stage:
             raise ValueError(f"state dict has stage ends {ends!r} for stage {stage} (one per finished stage)")
         i = state_dict.get("outer_iteration")

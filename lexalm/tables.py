@@ -173,6 +173,43 @@ class Tables:
             raise ValueError(f"state dict has {what or kind} of blocks {given}, this ALM has {sorted(tables)}")
         return {n: tables[n].check(v, check_sign=check_sign) for n, v in saved.items()}
 
+    def initial(self, multipliers: Mapping[str, Tensor]) -> tuple[Write, ...]:
+        """The loads of initial multipliers (of blocks with a declared shape), checked.
+
+        Raises:
+            KeyError, ValueError: an unknown block, a block without a declared shape, a tensor of another shape, or
+                multipliers that :meth:`MultiplierTable.check` refuses.
+        """
+        writes = []
+        for n, lam in multipliers.items():
+            if n not in self._tables[MULTIPLIERS]:
+                raise KeyError(f"unknown block {n!r}; blocks are {list(self._tables[MULTIPLIERS])}")
+            table = self._tables[MULTIPLIERS][n]
+            if table.shape is None:
+                raise ValueError(f"block {n!r}: initial multipliers need a declared shape=")
+            if not isinstance(lam, Tensor) or tuple(lam.shape) != table.shape:
+                raise ValueError(f"block {n!r}: initial multipliers must be a tensor of shape {table.shape}")
+            writes.append(Write.load(MULTIPLIERS, n, table.check(lam, "initial multipliers", check_sign=True)))
+        return tuple(writes)
+
+    def check_shapes(self, shapes: Mapping[str, tuple[int, ...]]) -> None:
+        """An update's residuals have the shapes the tables have (a first :meth:`~lexalm.HierarchicalALM.lagrangian`
+        may have set one since the update began)."""
+        for name, shape in shapes.items():
+            known = self._tables[MULTIPLIERS][name].shape
+            if known is not None and tuple(shape) != known:
+                raise ValueError(
+                    f"block {name!r}: this outer update's residual has shape {tuple(shape)}, the block's is {known} "
+                    "(set by a residual given since the update began); nothing was written"
+                )
+
+    def current(self, name: str, shape: tuple[int, ...]) -> Tensor:
+        """A block's multipliers as they stand, zeros of ``shape`` where there are none yet."""
+        table = self._tables[MULTIPLIERS][name]
+        if table.values is not None:
+            return table.values
+        return torch.zeros(table_shape(table.block, shape), dtype=table.block.dtype, device=table.device)
+
     def norm(self, name: str) -> float:
         """:math:`\\lVert\\lambda\\rVert_2` of a block's multipliers (0 before any)."""
         values = self._tables[MULTIPLIERS][name].values

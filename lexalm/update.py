@@ -13,6 +13,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
+from functools import reduce
 from typing import Any
 
 import torch
@@ -23,7 +24,7 @@ from .block import ConstraintBlock
 from .report import RowStats
 from .residuals import Residual, Rows, check_values, table_shape
 
-__all__ = ["ChunkResult", "Chunks", "Note", "OuterUpdate"]
+__all__ = ["ChunkResult", "Chunks", "Note", "OuterUpdate", "figures"]
 
 Note = tuple[str, type[Warning]]
 """A warning an outer update gives once it is written: its message and category."""
@@ -68,6 +69,11 @@ class Chunks:
 
     def names(self) -> set[str]:
         return set(self.results) | set(self.pending)
+
+
+def figures(results: Mapping[str, list[ChunkResult]]) -> dict[str, RowStats]:
+    """Each block's figures over every chunk given of it."""
+    return {n: reduce(RowStats.merge, (c.stats for c in chunks)) for n, chunks in results.items()}
 
 
 class OuterUpdate:
