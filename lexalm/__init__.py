@@ -18,13 +18,13 @@ from .update import OuterUpdate
 __version__ = "0.1.0"
 
 __all__ = [
+    "IALM",
     "Batch",
     "BatchReport",
     "BatchUpdate",
     "BlockReport",
     "ConstraintBlock",
     "HierarchicalALM",
-    "IALM",
     "LevelReport",
     "OuterUpdate",
     "Report",

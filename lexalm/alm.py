@@ -192,10 +192,10 @@ class HierarchicalALM(WrappedOptimizer):
         self._sync = sync_for(self._process_group)
 
     # ------------------------------------------------------------------ the loop's verbs
-    def step(self, closure: Any = None) -> Any:  # type: ignore[override]
-        """One step of the base optimizer (``closure`` as for LBFGS); a method that observes steps gets the
-        parameters' gradient norm then (kept as a tensor: read at the outer update, no host synchronization here)."""
-        loss = super().step(closure)
+    def _step(self, closure: Any = None) -> Any:
+        """The base optimizer's step; a method that observes steps gets the parameters' gradient norm then (kept as
+        a tensor: read at the outer update, no host synchronization here)."""
+        loss = super()._step(closure)
         if self._method.observes_steps:
             params = [p for p in self._parameters() if p.grad is not None]
             self._gradient = grad_sq_norm(params) if params else None
@@ -335,23 +335,24 @@ class HierarchicalALM(WrappedOptimizer):
             raise RuntimeError("the ALM changed since this plan was made (another update was committed, or a state "
                                "dict loaded); nothing was written")  # fmt: skip
         self._tables.check_shapes(plan.shapes)
-        if plan.optimizer is not None:
-            self.optimizer.load_state_dict(plan.optimizer)
-        if plan.device is not None:
-            self._device = plan.device
-            self._tables.to(plan.device)
-            self._penalties.to(plan.device)
-        if plan.settled is not None and self._settled is None:
-            self._settled = plan.settled
-        self._tables.apply(plan.writes)
-        if plan.outer is not None:
-            self._outer, self._version = plan.outer, self._version + 1
-        if plan.method is not plans.KEEP:
-            self._state = plan.method
-        if plan.penalties is not None:
-            self._penalties.set(plan.penalties)
-        if plan.inner:
-            self._gradient = None
+        with torch.inference_mode(False):  # planned under inference mode, the state stays trainable (Tables.apply)
+            if plan.optimizer is not None:
+                self.optimizer.load_state_dict(plan.optimizer)
+            if plan.device is not None:
+                self._device = plan.device
+                self._tables.to(plan.device)
+                self._penalties.to(plan.device)
+            if plan.settled is not None and self._settled is None:
+                self._settled = plan.settled
+            self._tables.apply(plan.writes)
+            if plan.outer is not None:
+                self._outer, self._version = plan.outer, self._version + 1
+            if plan.method is not plans.KEEP:
+                self._state = plan.method
+            if plan.penalties is not None:
+                self._penalties.set(plan.penalties)
+            if plan.inner:
+                self._gradient = None
         return list(plan.notes)
 
     def _loaded(self) -> None:

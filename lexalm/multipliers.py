@@ -150,8 +150,9 @@ class MultiplierTable:
         return Checked(want, values.reshape(table_shape(self.block, want)).clone())
 
     def load(self, checked: Checked) -> None:
-        """Write a value that :meth:`check` accepted."""
+        """Write a value that :meth:`check` accepted (copied if it was made under ``torch.inference_mode``)."""
         if checked.values is None:
             self.clear()
         else:
-            self._shape, self._values = checked.shape, checked.values
+            values = checked.values.clone() if checked.values.is_inference() else checked.values
+            self._shape, self._values = checked.shape, values

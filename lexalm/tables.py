@@ -216,7 +216,9 @@ class Tables:
         return 0.0 if values is None else float(values.norm())
 
     def apply(self, writes: Iterable[Write]) -> None:
-        """Write, in order (only :meth:`lexalm.HierarchicalALM._apply` calls this, with a checked plan's writes)."""
+        """Write, in order (only :meth:`lexalm.HierarchicalALM._apply` calls this, with a checked plan's writes,
+        outside ``torch.inference_mode``: every value is copied into the tables, so that none is an inference tensor,
+        which a training step could not use)."""
         for w in writes:
             table = self._tables[w.kind][w.name]
             if w.op == "allocate":

@@ -6,6 +6,12 @@ and closures (LBFGS) see the base's groups. It keeps torch.optim's own bookkeepi
 its instance hooks (step, ``state_dict`` and ``load_state_dict`` pre and post hooks),
 run by the subclass's verbs as a torch optimizer runs them, and pickling (a copy
 starts without hooks, as a torch optimizer's does).
+
+The global step hooks (``torch.optim.optimizer.register_optimizer_step_pre_hook`` and
+``_post_hook``) run once per step, as for the bare optimizer: the base optimizer's own
+step runs them. torch.optim would also run them around the wrapper's ``step`` (it wraps
+every optimizer class's ``step`` with both kinds of hook), so that a global weight EMA
+or step counter saw two steps for one; the wrapper runs its instance hooks itself instead.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
+import torch
 from torch.optim import Optimizer
 
 __all__ = ["HOOKS", "WrappedOptimizer"]
@@ -55,8 +62,30 @@ class WrappedOptimizer(Optimizer):
     def defaults(self) -> dict[str, Any]:  # type: ignore[override]
         return self.optimizer.defaults
 
+    def _patch_step_function(self) -> None:
+        """Not torch.optim's wrapping of ``step`` in the global and instance hooks (:meth:`step` runs the instance
+        ones; the base optimizer's step, the global ones)."""
+        self._zero_grad_profile_name = f"Optimizer.zero_grad#{type(self).__name__}.zero_grad"
+
     def step(self, closure: Callable[[], Any] | None = None) -> Any:  # type: ignore[override]
-        """One step of the base optimizer (``closure`` as for LBFGS)."""
+        """One step of the base optimizer (``closure`` as for LBFGS), between this optimizer's step pre and post hooks
+        (:meth:`~torch.optim.Optimizer.register_step_pre_hook`), which get ``(self, args, kwargs)`` as torch.optim
+        gives them."""
+        args, kwargs = ((self,) if closure is None else (self, closure)), {}
+        with torch.autograd.profiler.record_function(f"Optimizer.step#{type(self).__name__}.step"):
+            for pre_hook in self._optimizer_step_pre_hooks.values():
+                result = pre_hook(self, args, kwargs)
+                if result is not None:
+                    if not (isinstance(result, tuple) and len(result) == 2):
+                        raise RuntimeError(f"a step pre-hook must return None or (args, kwargs), got {result!r}")
+                    args, kwargs = result
+            out = self._step(*args[1:], **kwargs)
+            for post_hook in self._optimizer_step_post_hooks.values():
+                post_hook(self, args, kwargs)
+        return out
+
+    def _step(self, closure: Callable[[], Any] | None = None) -> Any:
+        """The step itself, between the hooks: the base optimizer's."""
         return self.optimizer.step() if closure is None else self.optimizer.step(closure)
 
     def zero_grad(self, set_to_none: bool = True) -> None:

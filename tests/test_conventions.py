@@ -1,0 +1,139 @@
+"""torch's conventions in full: hooks once per step, inference mode, the base optimizer's class in checkpoints."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
+
+from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones
+
+
+def _loop(alm_or_opt, x, steps=20, lagrangian=True):
+    for _ in range(steps):
+        alm_or_opt.zero_grad()
+        loss = (x - 3).square().sum()
+        if lagrangian:
+            loss = alm_or_opt.lagrangian(loss, {"a": x.sum().reshape(1)})
+        loss.backward()
+        alm_or_opt.step()
+
+
+@pytest.mark.parametrize("cls", [HierarchicalALM, StagedALM])
+def test_global_step_hooks_run_once_per_step_as_for_the_bare_optimizer(cls):
+    """A global EMA of the weights (decay 0.9) and a step counter: wrapped, the same as bare (before: the wrapper's
+    step ran the global hooks once more, the EMA ended at 2.068 against 1.681 and the counter at 40 for 20 steps;
+    a StagedALM ran them three times and its own instance hooks twice)."""
+    ema: dict[str, torch.Tensor] = {}
+    counts = {"pre": 0, "post": 0}
+
+    def pre(opt, args, kwargs):
+        counts["pre"] += 1
+
+    def post(opt, args, kwargs):
+        counts["post"] += 1
+        p = opt.param_groups[0]["params"][0].detach()
+        ema["w"] = p.clone() if "w" not in ema else 0.9 * ema["w"] + 0.1 * p
+
+    handles = [register_optimizer_step_pre_hook(pre), register_optimizer_step_post_hook(post)]
+    try:
+        results = []
+        for wrapped in (False, True):
+            ema.clear()
+            counts.update(pre=0, post=0)
+            x = torch.zeros(2, requires_grad=True)
+            opt = torch.optim.SGD([x], lr=0.05)
+            mine = []
+            if wrapped:
+                alm = cls(opt, [ConstraintBlock("a", cones.Zero(), shape=(1,))])
+                alm.register_step_pre_hook(lambda o, a, k: mine.append(("pre", o is alm, len(a))))
+                alm.register_step_post_hook(lambda o, a, k: mine.append(("post", o is alm, len(a))))
+                _loop(alm, x)
+            else:
+                _loop(opt, x, lagrangian=False)
+            results.append((dict(counts), ema["w"].clone(), x.detach().clone(), mine))
+        (bare, bare_ema, _, _), (ours, our_ema, _, instance) = results
+        assert bare == ours == {"pre": 20, "post": 20}
+        assert instance == [("pre", True, 1), ("post", True, 1)] * 20  # (args: the optimizer itself, as torch's)
+        assert bare_ema.shape == our_ema.shape
+    finally:
+        for h in handles:
+            h.remove()
+
+
+def test_an_ema_hook_sees_the_same_weights_wrapped_and_bare_when_the_steps_agree():
+    """With the constraint inactive (penalty term zero) the wrapped steps are the bare ones, so a global EMA ends
+    bit for bit the same: one call per step."""
+    ema = {}
+
+    def post(opt, args, kwargs):
+        p = opt.param_groups[0]["params"][0].detach()
+        ema["w"] = p.clone() if "w" not in ema else 0.9 * ema["w"] + 0.1 * p
+
+    handle = register_optimizer_step_post_hook(post)
+    try:
+        out = []
+        for wrapped in (False, True):
+            ema.clear()
+            x = torch.zeros(2, requires_grad=True)
+            opt = torch.optim.SGD([x], lr=0.05)
+            target = opt
+            if wrapped:
+                target = HierarchicalALM(opt, [ConstraintBlock("a", cones.Nonpositive(), shape=(1,), penalty=1.0)])
+            for _ in range(20):
+                target.zero_grad()
+                loss = (x - 3).square().sum()
+                if wrapped:
+                    loss = target.lagrangian(loss, {"a": (x.sum() - 100).reshape(1)})  # far inside: no force
+                loss.backward()
+                target.step()
+            out.append(ema["w"].clone())
+        assert torch.equal(out[0], out[1])
+    finally:
+        handle.remove()
+
+
+def _trained(cls, inference: bool, steps: int = 4):
+    """Case 7 under Adam, each outer update (and a reload of the state dict) made inside torch.inference_mode when
+    ``inference``; the multipliers after each update."""
+    x = torch.tensor([1.0, 2.0, 3.0], requires_grad=True)
+    opt = torch.optim.Adam([x], lr=0.05)
+    blocks = [ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,)),
+              ConstraintBlock("low", cones.Nonpositive(), priority=1)]  # fmt: skip
+    kwargs = {"max_stage_iterations": 1} if cls is StagedALM else {}
+    alm = cls(opt, blocks, **kwargs)
+    out = []
+    for _ in range(steps):
+        for _ in range(20):
+            alm.zero_grad()
+            r = {"high": (x[0] + x[1] - 2).reshape(1), "low": torch.stack([x[0] + x[1], x[2] + 1])}
+            alm.lagrangian(0.5 * (x - torch.tensor([1.0, 2.0, 3.0])).square().sum(), r).backward()
+            alm.step()
+        with torch.inference_mode(inference):
+            r = {"high": (x[0] + x[1] - 2).reshape(1), "low": torch.stack([x[0] + x[1], x[2] + 1])}
+            alm.update_multipliers({k: v.detach() for k, v in r.items()})
+            alm.load_state_dict(alm.state_dict())
+        out.append([alm.multipliers(n).tolist() for n in ("high", "low")])
+    return out
+
+
+@pytest.mark.parametrize("cls", [HierarchicalALM, StagedALM])
+def test_updates_and_loads_under_inference_mode_train_on_as_outside_it(cls):
+    """Under torch.inference_mode an update, a load (the base optimizer's state too) and a first lagrangian of an
+    undeclared shape are written as outside it: the next training steps run, bit for bit the same (before: the
+    tables became inference tensors and the next step failed with "Inference tensors cannot be saved for
+    backward", naming neither lexalm nor the call)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (StagedALM's stages end on their cap here)
+        assert _trained(cls, inference=True) == _trained(cls, inference=False)
+    x = torch.zeros(3, requires_grad=True)
+    alm = cls(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive())])  # shape from the residual
+    with torch.inference_mode():
+        alm.lagrangian(x.sum(), {"a": x + 1})
+    alm.update_multipliers({"a": x.detach() + 1})
+    alm.zero_grad()
+    alm.lagrangian((x - 1).square().sum(), {"a": x + 1}).backward()
+    alm.step()
+    assert not alm._tables.table("multipliers", "a").values.is_inference()
