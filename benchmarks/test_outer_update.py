@@ -55,3 +55,35 @@ def test_outer_update(benchmark, impl):
     step = {"bare": bare_update, "lexalm": lexalm_update}[impl]()
     benchmark.group = "outer update, 320k + 20k indexed rows"
     benchmark(step)
+
+
+# ---------------------------------------------------------------- a chunked update: a chunk costs its own rows
+CHUNK, CHUNKS = 1000, 1000
+
+
+def chunked_update(table_rows: int | None):
+    """1000 chunks of 1000 rows into a table of ``table_rows`` rows (``None``: one dense update of 1e6 rows)."""
+    n = table_rows or CHUNK * CHUNKS
+    x = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("r", cones.Nonpositive(), shape=(n,), penalty=1.0)], check_schedules=False)  # fmt: skip
+    g = torch.Generator().manual_seed(0)
+    values, rows = torch.randn(CHUNK * CHUNKS, generator=g), torch.randperm(n, generator=g)[: CHUNK * CHUNKS]
+
+    def dense():
+        alm.update_multipliers({"r": values})
+
+    def chunked():
+        with alm.outer_update() as u:
+            for k in range(CHUNKS):
+                at = slice(k * CHUNK, (k + 1) * CHUNK)
+                u.add({"r": (values[at], rows[at])})
+
+    return dense if table_rows is None else chunked
+
+
+@pytest.mark.parametrize("impl", ["dense", "chunked, 1e6-row table", "chunked, 1e7-row table"])
+def test_chunked_update(benchmark, impl):
+    rows = {"dense": None, "chunked, 1e6-row table": 10**6, "chunked, 1e7-row table": 10**7}[impl]
+    benchmark.group = "1e6 rows: one dense update, or 1000 chunks of 1000"
+    benchmark.pedantic(chunked_update(rows), rounds=3 if rows else 10, iterations=1)

@@ -132,10 +132,16 @@ def check_values(block: ConstraintBlock, rows: Rows) -> None:
     lo, hi = int(rows.index.min()), int(rows.index.max())
     if lo < 0 or hi >= n:
         raise ValueError(f"{where}: index out of range [0, {n}): min {lo}, max {hi}")
-    counts = torch.bincount(rows.index, minlength=n)
-    if bool((counts > 1).any()):
-        dup = int((counts > 1).nonzero()[0, 0])
-        raise ValueError(f"{where}: index has duplicates (row {dup} appears {int(counts[dup])} times)")
+    # rows given twice: a chunk of a few rows costs its own size (sorted), never the block's; a large part of the
+    # block one pass over it (counted), which is as much
+    if 4 * rows.index.numel() >= n:
+        repeated = (torch.bincount(rows.index, minlength=n) > 1).nonzero()[:, 0]
+    else:
+        ordered = rows.index.sort().values
+        repeated = ordered[1:][ordered[1:] == ordered[:-1]]
+    if repeated.numel():
+        dup = int(repeated[0])
+        raise ValueError(f"{where}: index has duplicates (row {dup} appears {int((rows.index == dup).sum())} times)")
 
 
 def _describe(x: object) -> str:

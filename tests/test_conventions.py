@@ -137,3 +137,21 @@ def test_updates_and_loads_under_inference_mode_train_on_as_outside_it(cls):
     alm.lagrangian((x - 1).square().sum(), {"a": x + 1}).backward()
     alm.step()
     assert not alm._tables.table("multipliers", "a").values.is_inference()
+
+
+@pytest.mark.parametrize(
+    ("index", "row", "times"),
+    [([7, 2, 7], 7, 2), ([9, 3, 3, 9, 9], 3, 2), (list(range(300)) + [5, 5], 5, 3), ([1] * 400, 1, 400)],
+    ids=["few rows", "two repeated", "most of the block", "one row over and over"],
+)
+def test_a_chunk_with_a_row_twice_names_the_smallest_repeated_row(index, row, times):
+    """A chunk of a 1000-row block: a few rows are checked by sorting them (a chunk costs its own size, not the
+    block's: before, every chunk counted all 1000 rows), a large part of the block by counting; either names the
+    smallest row given more than once and how often (counted by hand here)."""
+    from lexalm.residuals import Rows, check_values
+
+    block = ConstraintBlock("r", cones.Nonpositive(), shape=(1000,))
+    idx = torch.tensor(index)
+    with pytest.raises(ValueError, match=rf"block 'r': index has duplicates \(row {row} appears {times} times\)"):
+        check_values(block, Rows(torch.zeros(len(index)), idx, (1000,)))
+    check_values(block, Rows(torch.zeros(len(set(index))), torch.tensor(sorted(set(index))), (1000,)))
