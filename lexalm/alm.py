@@ -297,7 +297,7 @@ class HierarchicalALM(WrappedOptimizer):
         now, outer, method = self._now(), self._outer, self._method
         state_dict = {
             "format_version": FORMAT_VERSION,
-            "method": type(self).__name__,
+            **now.writer().entries(),
             "outer_iteration": outer.iteration,
             "optimizer": self.optimizer.state_dict(),
             "blocks": now.records(outer.iteration, now.view.schedules()),

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -32,6 +32,7 @@ from .weights import table_rows
 
 __all__ = [
     "FORMAT_VERSION",
+    "Writer",
     "block_record",
     "check_optimizer_groups",
     "cone_record",
@@ -251,16 +252,37 @@ def check_optimizer_groups(optimizer: torch.optim.Optimizer, saved: Mapping[str,
                          f"{ours}")  # fmt: skip
 
 
+class Writer(NamedTuple):
+    """Who writes a state dict: the ALM's class, its method's name and its base optimizer's class."""
+
+    cls: str
+    method: str
+    optimizer: str
+
+    def entries(self) -> dict[str, str]:
+        """How a state dict records them."""
+        return {"method": self.cls, "algorithm": self.method, "optimizer_class": self.optimizer}
+
+    def mismatches(self, state: Mapping[str, Any]) -> list[str]:
+        """What of them a state dict says otherwise (older ones, without a method's name or an optimizer's class:
+        the method their class always had, and the optimizer unchecked)."""
+        method = state.get("algorithm", "Stages" if state.get("method") == "StagedALM" else "IALM")
+        optimizer = state.get("optimizer_class", self.optimizer)
+        pairs = (("method", method, self.method), ("base optimizer", optimizer, self.optimizer))
+        return [f"its {what} is {theirs!r}, this one's {ours!r}" for what, theirs, ours in pairs if theirs != ours]
+
+
 def read(
-    state_dict: object, cls: str, records: Callable[[int], Mapping[str, Mapping[str, Any]]]
+    state_dict: object, writer: Writer, records: Callable[[int], Mapping[str, Mapping[str, Any]]]
 ) -> tuple[int, dict[str, Any]]:
-    """A state dict's outer iteration and its body in the current format, checked against the ALM's class ``cls``
-    and its block records at that iteration (``records(i)``); writes nothing.
+    """A state dict's outer iteration and its body in the current format, checked against the ALM that loads it
+    (``writer``) and its block records at that iteration (``records(i)``); writes nothing.
 
     Raises:
-        ValueError: not a state dict of this class, an unknown format, a malformed counter, missing entries, or
-            another problem (every difference named, :func:`mismatches`).
+        ValueError: not a state dict of this class, method or base optimizer, an unknown format, a malformed
+            counter, missing entries, or another problem (every difference named, :func:`mismatches`).
     """
+    cls = writer.cls
     if not isinstance(state_dict, Mapping) or "format_version" not in state_dict:
         raise ValueError(f"not a {cls} state dict (no 'format_version')")
     if state_dict.get("method", cls) != cls:
@@ -279,6 +301,9 @@ def read(
         raise ValueError(f"state dict lacks {sorted(lacks)}")
     if state["method"] != cls:
         raise ValueError(f"the state dict was written by a {state['method']}; this is a {cls}")
+    other = writer.mismatches(state)
+    if other:
+        raise ValueError(f"the state dict was written by another {cls}: " + "; ".join(other))
     problems = mismatches(state["blocks"], ours)
     if problems:
         raise ValueError(f"the state dict is of another problem than this {cls}'s: " + "; ".join(problems))

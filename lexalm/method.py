@@ -83,10 +83,12 @@ class Advance(Generic[S]):
 
 
 class Method(Protocol[S]):
-    """An ALM's algorithm (see the module text). ``key``: the state-dict entry its state goes in (``None``: it has
-    none); ``tables``: the kinds of per-row table it owns (the store dumps, checks and moves them);
-    ``observes_steps``: the ALM keeps the squared gradient norm of each :meth:`step` for :meth:`advance`."""
+    """An ALM's algorithm (see the module text). ``name``: what state dicts record of it (a state dict of another
+    method is refused); ``key``: the state-dict entry its state goes in (``None``: it has none); ``tables``: the
+    kinds of per-row table it owns (the store dumps, checks and moves them); ``observes_steps``: the ALM keeps the
+    squared gradient norm of each step for :meth:`advance`."""
 
+    name: str
     key: str | None
     tables: tuple[str, ...]
     observes_steps: bool
@@ -143,6 +145,7 @@ class IALM:
         (True, ())
     """
 
+    name = "IALM"
     key = None
     tables: tuple[str, ...] = ()
     observes_steps = False

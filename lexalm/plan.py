@@ -24,7 +24,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from ._checks import caller_level
-from .checkpoint import check_optimizer_groups, load_outer, read
+from .checkpoint import Writer, check_optimizer_groups, load_outer, read
 from .distributed import Sync
 from .method import Method, View
 from .problem import Settled
@@ -102,6 +102,10 @@ class Now:
         now)."""
         schedules = settled.schedules if settled is not None else self.view.schedules()
         return self.method.in_force(state, self.view.problem.penalties_at(i, schedules))
+
+    def writer(self) -> Writer:
+        """Who writes this ALM's state dicts (its class, its method's name, its base optimizer's class)."""
+        return Writer(self.name, self.method.name, type(self.optimizer).__name__)
 
     def records(self, i: int, schedules: Mapping[str, Schedule]) -> dict[str, dict[str, Any]]:
         """What a checkpoint at outer iteration ``i`` says of each block (its penalty by ``schedules``)."""
@@ -183,7 +187,7 @@ def load(now: Now, state_dict: Mapping[str, Any]) -> Plan:
     }
     settled = problem.settle(shapes) if view.settled is None else None
     schedules = settled.schedules if settled is not None else view.schedules()
-    i, state = read(state_dict, now.name, partial(now.records, schedules=schedules))
+    i, state = read(state_dict, now.writer(), partial(now.records, schedules=schedules))
     checked = tables.check("multipliers", state["multipliers"], check_sign=True)
     writes = [Write.load("multipliers", n, c) for n, c in checked.items()]
     outer = load_outer(state, i, problem.blocks, len(problem.levels), tables.shapes(), view.device)

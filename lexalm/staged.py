@@ -59,6 +59,7 @@ price of an :math:`O(\omega/w)` error in the shifts.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
@@ -68,7 +69,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import bounded_int, finite_real, positive_finite, positive_int
+from ._checks import bounded_int, caller_level, finite_real, positive_finite, positive_int
 from .alm import HierarchicalALM
 from .block import ConstraintBlock
 from .cones import row_norms
@@ -269,6 +270,7 @@ class Stages:
             raised penalty (give ``max_penalty=penalty``); in float32 a ``grad_tol`` of 1e-6 is seldom met.
     """
 
+    name = "Stages"
     key = "stages"
     tables = ("shifts", "estimates")
     observes_steps = True
@@ -324,6 +326,35 @@ class Stages:
 
     def __repr__(self) -> str:
         return f"Stages(penalty={self.stage_penalty:g}, window={self.window}, tol={self.tol:g})"
+
+    def settings(self) -> dict[str, Any]:
+        """What a state dict records of the settings (the evidence a stage gathered is only meaningful under them)."""
+        caps = self.max_stage_iterations
+        return {"penalty": self.stage_penalty, "max_penalty": self.max_penalty, "distance_weight": self.distance_weight,
+                "objective_weight": self.objective_weight, "tol": self.tol, "grad_tol": self.grad_tol,
+                "window": self.window, "rtol": self.rtol,
+                "max_stage_iterations": list(caps) if isinstance(caps, Sequence) else caps}  # fmt: skip
+
+    def _check_settings(self, saved: object, levels: int) -> None:
+        """A state dict's settings against these: a difference is refused, naming it; none recorded (a state dict
+        of lexalm before 0.4) is said, since it cannot be checked."""
+        ours = self.settings()
+        if saved is None:
+            warnings.warn("the StagedALM state dict records no settings (written by an older lexalm): its stages "
+                          "continue under this StagedALM's settings, which cannot be checked against those it ran "
+                          "with", UserWarning, stacklevel=caller_level())  # fmt: skip
+            return
+        if not isinstance(saved, Mapping) or set(saved) != set(ours):
+            raise ValueError(f"state dict stage settings must give {sorted(ours)}, got {saved!r:.120}")
+        same = {"max_stage_iterations": lambda a, b: _per_level(a, levels) == _per_level(b, levels)}
+        differ = [f"{k} {saved[k]!r} there, {v!r} here" for k, v in ours.items()
+                  if not same.get(k, lambda a, b: a == b)(saved[k], v)]  # fmt: skip
+        if differ:
+            raise ValueError(
+                "the state dict's StagedALM ran with other settings: "
+                + "; ".join(differ)
+                + " (the stage's evidence was gathered under them; build the StagedALM with the same)"
+            )
 
     # ------------------------------------------------------------------ the method
     def initial(self, problem: Problem) -> StagedState:
@@ -580,6 +611,7 @@ class Stages:
         """The stage, its history and evidence (the shift and estimate tables are the ALM's to add)."""
         progress, pin = state.progress, state.pin
         return {
+            "settings": self.settings(),
             "stage": state.stage,
             "stage_ends": list(state.ends),
             "evidence": {"grad": progress.grad, "grad_max": progress.grad_max, "last_change": progress.last_change,
@@ -601,6 +633,7 @@ class Stages:
         levels = len(view.problem.levels)
         if not {"stage", "stage_ends"} <= set(saved):
             raise ValueError("not a StagedALM state dict (no complete 'stages' entry)")
+        self._check_settings(saved.get("settings"), levels)
         stage, ends = saved["stage"], saved["stage_ends"]
         stage = bounded_int(stage, "state dict stage", 0, levels)
         if not isinstance(ends, (list, tuple)) or len(ends) != stage:
@@ -804,6 +837,11 @@ for _setting in ("stage_penalty", "max_penalty", "distance_weight", "objective_w
                  "rtol"):  # fmt: skip
     setattr(StagedALM, _setting, property(lambda self, _s=_setting: getattr(self._method, _s),
                                           doc=f"The :class:`Stages` setting ``{_setting}``."))  # fmt: skip
+
+
+def _per_level(caps: object, levels: int) -> object:
+    """Stage caps as one per level (a single value stands for every level)."""
+    return list(caps) if isinstance(caps, (list, tuple)) else [caps] * levels
 
 
 def _copies(params: Sequence[Tensor]) -> tuple[Tensor, ...]:

@@ -155,3 +155,58 @@ def test_a_chunk_with_a_row_twice_names_the_smallest_repeated_row(index, row, ti
     with pytest.raises(ValueError, match=rf"block 'r': index has duplicates \(row {row} appears {times} times\)"):
         check_values(block, Rows(torch.zeros(len(index)), idx, (1000,)))
     check_values(block, Rows(torch.zeros(len(set(index))), torch.tensor(sorted(set(index))), (1000,)))
+
+
+def _staged_mid_stage(**settings):
+    x = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64, requires_grad=True)
+    alm = StagedALM(torch.optim.Adam([x], lr=0.05), [
+        ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=torch.float64),
+        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=torch.float64)], **settings)  # fmt: skip
+    return x, alm
+
+
+@pytest.mark.parametrize(
+    "other", [{"objective_weight": 0.5}, {"window": 7}, {"rtol": 0.1}, {"tol": 1e-6}, {"max_stage_iterations": 9}]
+)
+def test_a_staged_state_dict_loads_only_into_the_settings_it_ran_with(other):
+    """Before, a mid-stage state dict loaded without a word into a StagedALM built with another objective_weight,
+    window, rtol or tol, which continued another algorithm on evidence gathered under the old one."""
+    x, alm = _staged_mid_stage()
+    for _ in range(3):
+        alm.zero_grad()
+        alm.lagrangian((x - 1).square().sum(), {"high": (x[0] + x[1] - 2).reshape(1),
+                                                "low": torch.stack([x[0] + x[1], x[2] + 1])}).backward()  # fmt: skip
+        alm.step()
+        alm.update_multipliers({"high": (x[0] + x[1] - 2).detach().reshape(1),
+                                "low": torch.stack([x[0] + x[1], x[2] + 1]).detach()})  # fmt: skip
+    saved = alm.state_dict()
+    name = next(iter(other))
+    _, fresh = _staged_mid_stage(**other)
+    with pytest.raises(ValueError, match=f"ran with other settings: {name} "):
+        fresh.load_state_dict(saved)
+    assert fresh.outer_iteration == 0
+    _, same = _staged_mid_stage()
+    same.load_state_dict(saved)
+    assert same.outer_iteration == 3
+    older = {**saved, "stages": {k: v for k, v in saved["stages"].items() if k != "settings"}}
+    _, again = _staged_mid_stage(**other)
+    with pytest.warns(UserWarning, match="records no settings"):
+        again.load_state_dict(older)  # cannot be checked: said, and loaded
+    assert again.outer_iteration == 3
+
+
+def test_a_state_dict_names_its_base_optimizer_and_method():
+    """A state dict of an ALM over Adam into one over SGD (torch's own loads accept it) is refused like every other
+    mismatch, naming the classes; one of another method likewise; older state dicts, which record neither, load."""
+    x = torch.zeros(2, requires_grad=True)
+    blocks = [ConstraintBlock("c", cones.Zero(), shape=(1,))]
+    adam = HierarchicalALM(torch.optim.Adam([x]), blocks)
+    sgd = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks)
+    saved = adam.state_dict()
+    assert (saved["algorithm"], saved["optimizer_class"]) == ("IALM", "Adam")
+    with pytest.raises(ValueError, match="its base optimizer is 'Adam', this one's 'SGD'"):
+        sgd.load_state_dict(saved)
+    with pytest.raises(ValueError, match="its method is 'Stages', this one's 'IALM'"):
+        adam.load_state_dict({**saved, "algorithm": "Stages"})
+    older = {k: v for k, v in saved.items() if k not in ("algorithm", "optimizer_class")}
+    HierarchicalALM(torch.optim.Adam([x]), blocks).load_state_dict(older)
