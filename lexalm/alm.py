@@ -126,10 +126,9 @@ class HierarchicalALM(WrappedOptimizer):
         self._gradient: Tensor | None = None  # the squared gradient norm at the last step, if the method observes it
         start = plans.start(self._now(), multipliers or {})
         self._apply(start)
-        if check_schedules:
-            levels = [[(n, problem.given[n]) for n in level] for level in problem.levels]
-            for msg in check_hierarchy(levels):
-                warnings.warn(msg, ScheduleWarning, stacklevel=2)
+        levels = [[(n, problem.given[n]) for n in level] for level in problem.levels]
+        for msg in [*(check_hierarchy(levels) if check_schedules else ()), *problem.overflows(not check_schedules)]:
+            warnings.warn(msg, ScheduleWarning, stacklevel=2)
         plans.warn(start.settled)
 
     # ------------------------------------------------------------------ accessors

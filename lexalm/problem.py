@@ -21,7 +21,7 @@ from . import functional as F
 from .block import ConstraintBlock
 from .checkpoint import block_record
 from .residuals import Residual, Rows, parse
-from .schedules import Scaled, Schedule, default_schedules, penalty_at
+from .schedules import HORIZON, Scaled, Schedule, default_schedules, leaves, penalty_at
 from .weights import inversions, level_factors, reference_rows, table_rows, term_scale
 
 __all__ = ["Problem", "Settled"]
@@ -104,6 +104,27 @@ class Problem:
         }
         check = self.check_weights and len(self.levels) > 1
         return Settled(reference, schedules, inversions(self.levels, self.blocks, schedules, rows) if check else [])
+
+    def overflows(self, defaults_only: bool = False) -> list[str]:
+        """A message naming the blocks whose schedule leaves their table's dtype within
+        :data:`lexalm.schedules.HORIZON` outer iterations, and when (every update from then on would be refused);
+        none if none does. ``defaults_only``: only the blocks on their level's default (a schedule that raises is
+        :func:`~lexalm.schedules.check_hierarchy`'s to report)."""
+        found = []
+        for name, block in self.blocks.items():
+            if defaults_only and block.penalty is not None:
+                continue
+            try:
+                i = leaves(self.given[name], block.dtype)
+            except ValueError:
+                continue
+            if i is not None:
+                found.append(f"{name!r} ({self.given[name]!r}, {block.dtype}) at i={i}")
+        if not found:
+            return []
+        return [f"penalties leave their table's dtype within {HORIZON} outer iterations, after which every update "
+                f"is refused: {'; '.join(found)}; use dtype=torch.float64 for these blocks, fewer levels, or "
+                "penalties of your own"]  # fmt: skip
 
     def penalties_at(self, i: int, schedules: Mapping[str, Schedule] | None = None) -> dict[str, float]:
         """Every block's penalty at outer iteration ``i`` (``schedules``: the settled ones; default: as given),

@@ -12,6 +12,7 @@ level, :math:`\sum_i \gamma_i = \infty`, and between successive levels
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -30,8 +31,13 @@ __all__ = [
     "check_hierarchy",
     "default_schedules",
     "evaluate",
+    "leaves",
     "penalty_at",
+    "values",
 ]
+
+HORIZON = 10_000
+"""How far the construction-time checks look (outer iterations)."""
 
 Schedule = Callable[[int], float]
 
@@ -204,13 +210,84 @@ def penalty_at(schedule: Schedule, i: int, name: str = "?") -> float:
     return number
 
 
+def values(schedule: Schedule, horizon: int = HORIZON, name: str = "?") -> tuple[float, ...]:
+    """``penalty_at(schedule, i)`` for ``i`` in ``[0, horizon)``, checked; computed once per schedule and horizon
+    (a schedule that hashes, as every class here does: the checks of many ALMs with the default schedules, a
+    :class:`~lexalm.Batch`'s, cost one evaluation).
+
+    Raises:
+        ValueError: as :func:`penalty_at`, at the first ``i`` it refuses.
+
+    Example:
+        >>> from lexalm.schedules import Harmonic, values
+        >>> values(Harmonic(5.0), 3)
+        (5.0, 2.5, 1.6666666666666667)
+    """
+    if isinstance(schedule, Scaled):  # the inner schedule's values, scaled: one evaluation serves every factor
+        return tuple(schedule.factor * v for v in values(schedule.schedule, horizon, name))
+    try:
+        return _cached(schedule, horizon)
+    except TypeError:  # (unhashable)
+        return _values(schedule, horizon, name)
+    except ValueError:  # (refused somewhere: said again, naming the block)
+        return _values(schedule, horizon, name)
+
+
+def _values(schedule: Schedule, horizon: int, name: str) -> tuple[float, ...]:
+    return tuple(penalty_at(schedule, i, name) for i in range(horizon))
+
+
+@functools.lru_cache(maxsize=32)
+def _cached(schedule: Schedule, horizon: int) -> tuple[float, ...]:
+    return _values(schedule, horizon, "?")
+
+
+def leaves(schedule: Schedule, dtype: object, horizon: int = HORIZON) -> int | None:
+    """The first outer iteration within ``horizon`` at which ``schedule`` leaves what a ``dtype`` (a floating
+    ``torch.dtype``) holds (below its smallest normal number or above its largest), or ``None``; once per schedule
+    and dtype. A schedule :func:`penalty_at` refuses within the horizon raises ``ValueError``.
+
+    Example:
+        >>> import torch
+        >>> from lexalm.schedules import Polynomial, leaves
+        >>> leaves(Polynomial(15.0, 18), torch.float32), leaves(Polynomial(15.0, 18), torch.float64)
+        (118, None)
+    """
+    try:
+        return _leaves(schedule, dtype, horizon)
+    except TypeError:  # (unhashable)
+        return _leaves.__wrapped__(schedule, dtype, horizon)
+
+
+@functools.lru_cache(maxsize=32)
+def _leaves(schedule: Schedule, dtype: object, horizon: int) -> int | None:
+    import torch  # (the schedules module needs no torch otherwise)
+
+    limits = torch.finfo(dtype)  # type: ignore[arg-type]
+    return next((i for i, v in enumerate(values(schedule, horizon)) if not limits.tiny <= v <= limits.max), None)
+
+
+@functools.lru_cache(maxsize=32)
+def _sums(schedule: Schedule, horizon: int, tail: int) -> tuple[float, float]:
+    v = values(schedule, horizon)
+    return math.fsum(v[:tail]), math.fsum(v[tail:])
+
+
+def _hashable(schedule: Schedule) -> bool:
+    try:
+        hash(schedule)
+    except TypeError:
+        return False
+    return True
+
+
 def evaluate(schedule: Schedule, i: int, name: str = "?") -> float:
     """Deprecated name of :func:`penalty_at`."""
     warnings.warn("lexalm.schedules.evaluate is now penalty_at", DeprecationWarning, stacklevel=2)
     return penalty_at(schedule, i, name)
 
 
-def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: int = 10_000) -> list[str]:
+def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: int = HORIZON) -> list[str]:
     r"""Numerical checks of the theory's conditions over ``horizon`` outer iterations.
 
     Args:
@@ -237,27 +314,27 @@ def check_hierarchy(levels: Sequence[Sequence[tuple[str, Schedule]]], horizon: i
     """
     msgs: list[str] = []
     tail = max(horizon // 10, 1)
-    values: list[list[list[float]]] = []
+    levels_values: list[list[tuple[float, ...]]] = []
     for level in levels:
         vals = []
         for name, sched in level:
             try:
-                v = [penalty_at(sched, i, name) for i in range(horizon)]
+                v = values(sched, horizon, name)
             except ValueError as err:
                 msgs.append(str(err))
                 return msgs
-            head, rest = math.fsum(v[:tail]), math.fsum(v[tail:])
+            head, rest = _sums(sched, horizon, tail) if _hashable(sched) else (math.fsum(v[:tail]), math.fsum(v[tail:]))
             if rest < 0.01 * head:
                 msgs.append(
                     f"block {name!r}: the penalty sum looks bounded (sum over i<{tail}: {head:.4g}, "
                     f"over {tail}<=i<{horizon}: {rest:.4g}); the theory needs sum(gamma) = inf"
                 )
             vals.append(v)
-        values.append(vals)
-    for p in range(len(values) - 1):
-        hi = [min(col) for col in zip(*values[p])]
-        lo = [max(col) for col in zip(*values[p + 1])]
-        early, late = lo[tail - 1] / hi[tail - 1], lo[-1] / hi[-1]
+        levels_values.append(vals)
+    for p in range(len(levels_values) - 1):
+        hi = [min(v[i] for v in levels_values[p]) for i in (tail - 1, -1)]  # the smallest penalty above, at two i
+        lo = [max(v[i] for v in levels_values[p + 1]) for i in (tail - 1, -1)]  # the largest below
+        early, late = lo[0] / hi[0], lo[1] / hi[1]
         if late > 0.99 * early:
             msgs.append(
                 f"levels {p} and {p + 1}: the penalty ratio low/high is not falling toward 0 "

@@ -29,11 +29,14 @@ multiplier update uses.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Mapping, Sequence
 
+import torch
+
 from .block import ConstraintBlock
-from .schedules import Schedule, penalty_at
+from .schedules import HORIZON, Schedule, values
 
 __all__ = ["inversions", "level_factors", "level_rates", "reference_rows", "row_weight", "table_rows", "term_scale"]
 
@@ -130,7 +133,7 @@ def inversions(
     blocks: Mapping[str, ConstraintBlock],
     schedules: Mapping[str, Schedule],
     rows: Mapping[str, int],
-    horizon: int = 10_000,
+    horizon: int = HORIZON,
     allowed: int = 3,
 ) -> list[str]:
     """Successive levels (among those with rows) whose row weights are inverted (a row below weighs at least as much as
@@ -148,20 +151,27 @@ def inversions(
         >>> print(inversions([["cap"], ["floor"]], blocks, sched, {"cap": 201, "floor": 1})[0])  # doctest: +ELLIPSIS
         levels 0 and 1: a row of 'floor' (1 row, reduction 'mean') weighs at least as much as a row of 'cap' ...
     """
-    # per outer iteration and level: (its lightest row's weight, block), (its heaviest row's weight, block)
+    # per level with rows, per outer iteration: its lightest row's weight and block, its heaviest row's and block
+    # (ties as min((weight, name)) and max((weight, name)) break them: by the name)
+    reference = max(1, *rows.values())
     extremes = []
-    for i in range(horizon):
-        at = {n: penalty_at(s, i, n) for n, s in schedules.items()}
-        weights = [w for w in _weights(levels, blocks, at, rows) if w]
-        extremes.append([(min((v, n) for n, v in w.items()), max((v, n) for n, v in w.items())) for w in weights])
+    for level in levels:
+        names = sorted(n for n in level if rows[n] > 0)
+        if not names:
+            continue
+        w = torch.stack([_row_weights(blocks[n], schedules[n], horizon, rows[n], reference) for n in names])
+        light, at_light = w.min(dim=0)  # (the first minimal: the smallest name)
+        heavy, at_heavy = w.flip(0).max(dim=0)  # (the first maximal of the reversed names: the largest name)
+        extremes.append((light, at_light, heavy, at_heavy, names))
     live = [k for k, level in enumerate(levels) if any(rows[n] > 0 for n in level)]
     out = []
-    for q, (p, below) in enumerate(itertools.pairwise(live)):
-        inverted = [(i, e[q][0], e[q + 1][1]) for i, e in enumerate(extremes) if e[q + 1][1][0] >= e[q][0][0]]
-        if not inverted or inverted[-1][0] < allowed:
+    for (p, below), above, under in zip(itertools.pairwise(live), extremes, extremes[1:]):
+        where = (under[2] >= above[0]).nonzero()[:, 0]
+        if not where.numel() or int(where[-1]) < allowed:
             continue
-        last = inverted[-1][0]
-        _, (high, h), (low, lo) = inverted[0]
+        first, last = int(where[0]), int(where[-1])
+        high, h = float(above[0][first]), above[4][int(above[1][first])]
+        low, lo = float(under[2][first]), under[4][-1 - int(under[3][first])]
         until = f"until outer iteration {last + 1}" if last < horizon - 1 else f"for all {horizon} iterations checked"
         out.append(
             f"levels {p} and {below}: a row of {lo!r} ({_rows(rows[lo])}, reduction {blocks[lo].reduction!r}) "
@@ -170,6 +180,27 @@ def inversions(
             "one; use reduction='uniform' or penalties that fall faster below"
         )
     return out
+
+
+def _row_weights(block: ConstraintBlock, schedule: Schedule, horizon: int, rows: int, reference: int) -> torch.Tensor:
+    """:func:`row_weight` at each of the schedule's first ``horizon`` penalties, as a float64 tensor (the same
+    divisions, so the same values)."""
+    penalty = _penalties(schedule, horizon, block.name)
+    if block.reduction == "sum":
+        return penalty
+    return penalty / max(reference if block.reduction == "uniform" else rows, 1)
+
+
+def _penalties(schedule: Schedule, horizon: int, name: str) -> torch.Tensor:
+    try:
+        return _tensor(schedule, horizon)
+    except (TypeError, ValueError):  # (unhashable, or refused: said again, naming the block)
+        return torch.tensor(values(schedule, horizon, name), dtype=torch.float64)
+
+
+@functools.lru_cache(maxsize=32)
+def _tensor(schedule: Schedule, horizon: int) -> torch.Tensor:
+    return torch.tensor(values(schedule, horizon), dtype=torch.float64)
 
 
 def _weights(

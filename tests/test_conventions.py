@@ -210,3 +210,27 @@ def test_a_state_dict_names_its_base_optimizer_and_method():
         adam.load_state_dict({**saved, "algorithm": "Stages"})
     older = {k: v for k, v in saved.items() if k not in ("algorithm", "optimizer_class")}
     HierarchicalALM(torch.optim.Adam([x]), blocks).load_state_dict(older)
+
+
+def test_default_penalties_that_leave_the_dtype_within_the_horizon_are_said_at_construction():
+    """Ten levels in float32: the top level's default 15 (i+1)^18 passes float32's largest value at the first i with
+    (i+1)^18 > max/15 (i = 118, by hand below); before, nothing said so until every update from then on was
+    refused. In float64, or with three levels, nothing is said."""
+    import math
+    import warnings
+
+    from lexalm import ScheduleWarning
+
+    top = math.ceil((torch.finfo(torch.float32).max / 15) ** (1 / 18)) - 1  # the first i + 1 past it, minus one
+    assert top == 118
+    x = torch.zeros(1, requires_grad=True)
+    for levels, dtype, said in ((10, torch.float32, True), (10, torch.float64, False), (3, torch.float32, False)):
+        blocks = [ConstraintBlock(f"b{k}", cones.Nonpositive(), priority=k, shape=(3,), dtype=dtype)
+                  for k in range(levels)]  # fmt: skip
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, check_schedules=False)
+        messages = [str(w.message) for w in caught if w.category is ScheduleWarning]
+        assert bool(messages) == said, messages
+        if said:
+            assert f"'b0' (Polynomial(scale=15.0, power=18), torch.float32) at i={top}" in messages[0]
