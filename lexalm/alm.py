@@ -171,7 +171,7 @@ class HierarchicalALM(WrappedOptimizer):
         return self
 
     def __repr__(self) -> str:
-        schedules = self._now().view.schedules()
+        schedules = self._view().schedules()
         blocks = ", ".join(f"{n}(level={self._problem.level_of[n]}, {b.cone!r}, penalty={schedules[n]!r})"
                            for n, b in self._problem.blocks.items())  # fmt: skip
         name, i = type(self).__name__, self.outer_iteration
@@ -229,7 +229,7 @@ class HierarchicalALM(WrappedOptimizer):
                 check_values(self._problem.blocks[name], rows)
         if self._settled is None:  # the weights settle the first time every shape is known
             self._apply(plans.settle(self._now(), parsed))
-        view, method, state, problem = self._now().view, self._method, self._state, self._problem
+        view, method, state, problem = self._view(), self._method, self._state, self._problem
         total = method.objective_term(view, state, objective.reshape(()))
         for name, rows in parsed.items():
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
@@ -258,7 +258,7 @@ class HierarchicalALM(WrappedOptimizer):
         """
         parse, evaluate = partial(self._parse, require_all=False), lambda n, r: plans.evaluate(self._now(), n, r)
         return OuterUpdate(self._problem.blocks, parse, evaluate, lambda c: plans.update(self._now(), c), self._apply,
-                           self._sync is not None, version=lambda: self._version)  # fmt: skip
+                           self._sync is not None, version=lambda: self._version, context=self._diverged)  # fmt: skip
 
     def report(self, residuals: Mapping[str, Residual] | None = None) -> Report:
         """Diagnostics per block and level; changes nothing.
@@ -271,7 +271,7 @@ class HierarchicalALM(WrappedOptimizer):
                 history of the updates (:mod:`lexalm.status`), not from one set of
                 figures.
         """
-        view, problem = self._now().view, self._problem
+        view, problem = self._view(), self._problem
         figures, source = self._outer.figures, "last update"
         if residuals is not None:
             figures, source = {}, "residuals"
@@ -360,18 +360,28 @@ class HierarchicalALM(WrappedOptimizer):
             post_hook(self)
 
     # ------------------------------------------------------------------ reading
+    def _view(self) -> View:
+        """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""
+        return View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
+                    self.feasibility_tol, self._device, self._parameters)  # fmt: skip
+
     def _now(self) -> plans.Now:
         """The ALM as it stands, read-only: what plans are made from."""
-        view = View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
-                    self.feasibility_tol, self._device, self._parameters)  # fmt: skip
-        return plans.Now(view, self._tables, self._method, self._state, self._version, self._gradient, self._sync,
-                        self.optimizer, type(self).__name__)  # fmt: skip
+        return plans.Now(self._view(), self._tables, self._method, self._state, self._version, self._gradient,
+                         self._sync, self.optimizer, type(self).__name__)  # fmt: skip
 
     def _parameters(self) -> list[Tensor]:
         return [p for g in self.optimizer.param_groups for p in g["params"]]
 
     def _parse(self, residuals: Mapping[str, Residual], require_all: bool = True) -> dict[str, Rows]:
         return self._problem.parse(residuals, self._tables.shapes(), self._device, require_all)
+
+    def _diverged(self) -> str:
+        """What a non-finite residual at an update says besides: where the run is, and the likely cause."""
+        penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in self._penalties.values.items())
+        return (f"at the update after outer iteration i={self.outer_iteration}, with the penalties {penalties} in "
+                "force: an inner loop that diverged (a step too long for the penalties) gives non-finite residuals; "
+                "try a smaller learning rate")  # fmt: skip
 
     def _plan_load(self, state_dict: Mapping[str, Any]) -> plans.Plan:
         """The load's pre-hooks, then every check of the state dict (:func:`lexalm.plan.load`); nothing written."""

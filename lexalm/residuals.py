@@ -11,6 +11,7 @@ row dim: a block without one (a single cone, a scalar) is one row, shape
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -114,8 +115,13 @@ def parse(block: ConstraintBlock, shape: tuple[int, ...] | None, value: object, 
     return Rows(c.to(torch.promote_types(c.dtype, block.dtype)), index, full)
 
 
-def check_values(block: ConstraintBlock, rows: Rows) -> None:
+def check_values(block: ConstraintBlock, rows: Rows, context: Callable[[], str] | None = None) -> None:
     """Value checks (these synchronize): finite residuals, indices in range and distinct.
+
+    Args:
+        block, rows: The block and its parsed rows.
+        context: What to add to a non-finite residual's message (an outer update: the iteration and the penalties
+            in force, where an inner loop may have diverged).
 
     Raises:
         ValueError: naming the block and the offending value.
@@ -125,7 +131,8 @@ def check_values(block: ConstraintBlock, rows: Rows) -> None:
     if not bool(finite.all()):
         bad = (~finite).reshape(finite.shape[0], -1).any(dim=1).nonzero()[:, 0]
         at = bad if rows.index is None else rows.index[bad]
-        raise ValueError(f"{where}: residual has NaN or Inf in {bad.numel()} row(s), first at row {int(at[0])}")
+        more = f"; {context()}" if context is not None else ""
+        raise ValueError(f"{where}: residual has NaN or Inf in {bad.numel()} row(s), first at row {int(at[0])}{more}")
     if rows.index is None or rows.index.numel() == 0:
         return
     n = table_shape(block, rows.shape)[0]

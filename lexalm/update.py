@@ -101,14 +101,17 @@ class OuterUpdate:
         apply: Callable[[Any], list[Note]],
         defer_dense: bool = False,
         version: Callable[[], object] = lambda: None,
+        context: Callable[[], str] | None = None,
     ) -> None:
         """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation, ``plan`` (every check
         of a commit, into a :class:`~lexalm.plan.Plan`), ``apply`` (its writes, which return the warnings to give),
-        and ``version``: what identifies the ALM's state (it changes with every commit and load)."""
+        ``version``: what identifies the ALM's state (it changes with every commit and load), and ``context``: what a
+        non-finite residual's message adds."""
         self._blocks = blocks
         self._parse, self._evaluate, self._plan, self._apply = parse, evaluate, plan, apply
         self._version, self._began = version, version()
         self._defer_dense = defer_dense  # dense residuals wait for their average over the ranks
+        self._context = context
         self._open = True
         self._staged = Chunks()
         self._seen: dict[str, Tensor] = {}  # rows given so far, built from a block's second chunk on
@@ -128,7 +131,7 @@ class OuterUpdate:
             if name in staged.shapes and rows.shape != staged.shapes[name]:
                 earlier = staged.shapes[name]
                 raise ValueError(f"block {name!r}: shape {rows.shape} differs from an earlier chunk's {earlier}")
-            check_values(blocks[name], rows)
+            check_values(blocks[name], rows, self._context)
             if name in staged.names():  # a later chunk of this block: its rows must be new
                 mask = self._seen.get(name)
                 if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask

@@ -234,3 +234,25 @@ def test_default_penalties_that_leave_the_dtype_within_the_horizon_are_said_at_c
         assert bool(messages) == said, messages
         if said:
             assert f"'b0' (Polynomial(scale=15.0, power=18), torch.float32) at i={top}" in messages[0]
+
+
+def test_a_non_finite_residual_at_an_update_says_where_the_run_is_and_what_to_try():
+    """SGD at a step too long for the penalties (15 (i+1)^2 above) diverges: the update's error names the outer
+    iteration, the penalties in force and a smaller learning rate (before: only the block and the row), and writes
+    nothing."""
+    x = torch.tensor([3.0], requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.3), [
+        ConstraintBlock("hi", cones.Nonpositive(), priority=0, shape=(1,)),
+        ConstraintBlock("lo", cones.Nonnegative(), priority=1, shape=(1,))])  # fmt: skip
+    with pytest.raises(ValueError) as caught:
+        for _ in range(30):
+            for _ in range(50):
+                alm.zero_grad()
+                alm.lagrangian((x - 5).square().sum(), {"hi": x, "lo": x - 1}).backward()
+                alm.step()
+            alm.update_multipliers({"hi": x.detach(), "lo": x.detach() - 1})
+    i = alm.outer_iteration
+    message = str(caught.value)
+    assert f"outer iteration i={i}" in message and f"'hi' {alm.penalty('hi'):.3g}" in message
+    assert "NaN or Inf" in message and "smaller learning rate" in message
+    assert alm.outer_iteration == i  # nothing written

@@ -78,6 +78,40 @@ def test_no_recompile_across_outer_iterations():
     assert counter.frame_count == 1
 
 
+def test_staged_alm_recompiles_once_per_stage_and_never_within_one():
+    """Three stages (two levels, each stage capped at one outer iteration): three compilations, one per stage (before:
+    one more, since the step's gradient record changed from None to a tensor under the compiled step's guards)."""
+    import warnings
+
+    from lexalm import StagedALM
+
+    dynamo.reset()
+    torch.manual_seed(0)
+    net, x = torch.nn.Linear(3, 1), torch.randn(64, 3)
+    alm = StagedALM(torch.optim.SGD(net.parameters(), lr=0.01), [
+        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(64,)),
+        ConstraintBlock("floor", cones.Nonnegative(), priority=1, shape=(64,))], max_stage_iterations=1)  # fmt: skip
+    counter = CompileCounter()
+
+    @torch.compile(backend=counter)
+    def lagrangian():
+        pred = net(x).squeeze(-1)
+        return alm.lagrangian(pred.square().mean(), {"cap": pred - 0.5, "floor": pred - 1.0})
+
+    seen = []
+    for _ in range(5):
+        for _ in range(3):
+            alm.zero_grad()
+            lagrangian().backward()
+            alm.step()
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pred = net(x).squeeze(-1)
+            alm.update_multipliers({"cap": pred - 0.5, "floor": pred - 1.0})
+        seen.append((alm.stage, counter.frame_count))
+    assert seen == [(1, 1), (2, 2), (2, 3), (2, 3), (2, 3)]
+
+
 def test_grad_of_the_term_is_gamma_times_the_displacement():
     """Danskin: d/dc [(g/2)||c - p||^2 - <lam, c - p>] = g (z - P(z)), z = c - lam/g (sum form)."""
     c, lam, gamma = torch.tensor([[1.5], [-2.0], [0.3]]), torch.tensor([[-1.0], [-0.5], [0.0]]), 2.0
