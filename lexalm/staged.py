@@ -23,7 +23,7 @@ A stochastic inner loop (a few steps of SGD or Adam) never makes the estimate st
 changing to ``tol`` nor the gradient vanish. For it a stage also ends on a *calm window*:
 over the last ``window`` outer updates that gave every row of the level, every
 entry of the estimate stays within :math:`\tau = \max(\text{tol},\ \text{rtol}\cdot\max|\bar s|)`
-of itself; an entry that moves one way through the window is extrapolated geometrically,
+of itself; an entry that moves one way through the window (or stops moving) is extrapolated geometrically,
 :math:`|\Delta_{last}|\,\rho/(1-\rho)` with :math:`\rho = (|\Delta_{last}|/|\Delta_{first}|)^{1/(W-2)}`,
 and must be within :math:`\tau` of its limit; the shifted constraints above miss by at
 most :math:`\tau`; and the estimate moved at all (a bit-identical window is a stalled
@@ -894,7 +894,10 @@ def calm_window(
             continue
         spread = max(spread, float((t.amax(0) - t.amin(0)).max()))
         steps = t.diff(dim=0)
-        trend = (steps > 0).all(0) | (steps < 0).all(0)  # an entry that moves one way: extrapolate it
+        # an entry that moves one way (or stops: a converged tail is no noise to average) is extrapolated; averaged,
+        # a window still converging geometrically freezes a value dragged toward its first, unconverged estimates
+        moving = (steps != 0).any(0)
+        trend = moving & ((steps >= 0).all(0) | (steps <= 0).all(0))
         first, last = steps[0].abs(), steps[-1].abs()
         rho = (last / first) ** (1 / (len(steps) - 1))
         remaining = torch.where(rho < 1, last * rho / (1 - rho), torch.full_like(rho, math.inf))

@@ -768,3 +768,40 @@ def test_a_checkpoint_mid_window_resumes_exactly():
     with pytest.raises(ValueError, match="window entries must give one estimate table per block"):
         fresh.load_state_dict(state)
     assert fresh.outer_iteration == 0 and fresh.stage == 0 and not fresh._state.progress.window
+
+
+def test_a_calm_window_still_converging_freezes_its_newest_estimate_not_its_mean():
+    """The class docstring's LBFGS example started from x = 0: stage 1 ends on a calm window whose estimates of
+    x0 + x1's shift are 1.9990, 1.9999996, 2, 2, 2 (converging, then bit-identical). Averaged they froze 1.99980, the
+    answer ended 3.3e-5 off and level 0 violated by 6.7e-5 for good; now the newest estimate is frozen and the run
+    reaches the exact answer (0.5, 1.5, -1)."""
+    from lexalm.staged import calm_window
+
+    x = torch.zeros(3, dtype=F64, requires_grad=True)
+    alm = StagedALM(torch.optim.LBFGS([x], max_iter=200, line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+                                      tolerance_change=1e-15), [
+        ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=F64),
+        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=F64)])  # fmt: skip
+
+    def residuals(v):
+        return {"high": (v[0] + v[1] - 2).reshape(1), "low": torch.stack([v[0] + v[1], v[2] + 1])}
+
+    def closure():
+        alm.zero_grad()
+        loss = alm.lagrangian(0.5 * (x - torch.tensor([1.0, 2.0, 3.0], dtype=F64)).square().sum(), residuals(x))
+        loss.backward()
+        return loss
+
+    for _ in range(20):
+        alm.step(closure)
+        alm.update_multipliers(residuals(x.detach()))
+    assert 1 in alm.calm  # (the window ended the stage, as before)
+    assert float((x.detach() - torch.tensor([0.5, 1.5, -1.0], dtype=F64)).norm()) < 1e-6
+    assert alm.shift("low").tolist() == pytest.approx([2.0, 0.0], abs=1e-6)
+    assert alm.report().levels[0].violation_max < 1e-9
+    converging = [torch.tensor([[v]], dtype=F64) for v in (1.9990004, 1.9999996, 2.0, 2.0, 2.0)]
+    calm = calm_window([{"low": t} for t in converging], 5, 1e-9, 1e-2, 0.0)
+    assert calm is not None and float(calm.shifts["low"]) == 2.0
+    noisy = [torch.tensor([[v]], dtype=F64) for v in (2.001, 1.999, 2.001, 1.999, 2.0)]
+    calm = calm_window([{"low": t} for t in noisy], 5, 1e-9, 1e-2, 0.0)
+    assert calm is not None and float(calm.shifts["low"]) == pytest.approx(2.0, abs=1e-12)  # noise: the mean
