@@ -218,7 +218,10 @@ class HierarchicalALM(WrappedOptimizer):
                 allowed and contribute nothing.
 
         Only what needs no host synchronization is checked here (names, shapes,
-        index dtype and length, device), unless ``check_values=True``.
+        index dtype and length, device), unless ``check_values=True``. Rows given by
+        index make a block's term an unbiased estimate of its full term; a dense
+        residual estimated on the minibatch (a group's mean) does not: its squared
+        penalty is biased by the estimate's variance (:mod:`lexalm.weights`).
         """
         if not isinstance(objective, Tensor) or objective.numel() != 1:
             got = f"shape {tuple(objective.shape)}" if isinstance(objective, Tensor) else type(objective).__name__

@@ -25,6 +25,16 @@ term is an unbiased estimate of its full term: the mean over the :math:`R` rows
 times :math:`N_b/N` under ``uniform``, the mean under ``mean``, the sum times
 :math:`N_b/R` under ``sum`` — so that the inner problem has the penalty the
 multiplier update uses.
+
+A *dense* residual that is itself estimated from the minibatch is another matter: a
+row that is a group's mean over the batch's samples, :math:`\hat c = c + e` with
+:math:`\mathbb E\,e = 0`, gives a squared penalty whose expectation is
+:math:`\lVert c\rVert^2 + \operatorname{Var} e` where the row is violated: the inner
+problem then pushes the constraint further than the full-data one asks (by the
+estimate's variance, which falls only like one over the batch's samples of the group)
+and the multipliers settle for a different problem. Give such a row its full-data value
+(a statistic kept beside the model), or write the constraint per sample and give the
+samples' rows by index.
 """
 
 from __future__ import annotations

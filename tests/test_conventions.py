@@ -256,3 +256,21 @@ def test_a_non_finite_residual_at_an_update_says_where_the_run_is_and_what_to_tr
     assert f"outer iteration i={i}" in message and f"'hi' {alm.penalty('hi'):.3g}" in message
     assert "NaN or Inf" in message and "smaller learning rate" in message
     assert alm.outer_iteration == i  # nothing written
+
+
+def test_a_group_mean_estimated_on_minibatches_biases_its_squared_penalty_by_the_estimate_s_variance():
+    """What lexalm.weights says of dense residuals estimated on a minibatch: for c_hat = the batch mean of a group's
+    samples, E[penalty term] = gamma/2 (c^2 + Var c_hat) (lambda = 0, equality), not gamma/2 c^2 (Monte Carlo against
+    the closed form; Var c_hat = sigma^2 / batch for sampling with replacement)."""
+    from lexalm import functional as F
+
+    g = torch.Generator().manual_seed(0)
+    samples = 0.3 + torch.randn(10_000, generator=g, dtype=torch.float64)  # the group's values: c = their mean
+    c = float(samples.mean())
+    batch, gamma = 16, 2.0
+    draws = samples[torch.randint(0, samples.numel(), (200_000, batch), generator=g)].mean(1)
+    terms = torch.stack([F.penalty_term(d.reshape(1), torch.zeros(1, dtype=torch.float64), gamma, cones.Zero())
+                         for d in draws[:20_000]])  # fmt: skip
+    variance = float(samples.var(unbiased=False)) / batch
+    assert float(terms.mean()) == pytest.approx(gamma / 2 * (c**2 + variance), rel=0.03)
+    assert float(terms.mean()) > 1.5 * gamma / 2 * c**2  # the bias is not small beside the full-data term here
