@@ -24,7 +24,7 @@ TARGETS = {
     "toy-car MLP step": "lexalm <= 1.03 x hand",
     "outer update, 320k + 20k indexed rows": "lexalm <= 1.5 x bare",
     "env: 2000 rollouts x 260 steps": "torchrl env <= 2 x plain loop",
-    "1e6 rows: one dense update, or 1000 chunks of 1000": "a chunk costs its rows: 1e7-row table <= 1.3 x 1e6-row table",
+    "1e6 rows: one dense update, or 1000 chunks of 1000": "a chunk costs its rows: 1e7-row table <= 1.3 x 1e6-row",
     "100 three-level ALMs built": "checked <= 3 x unchecked",
 }
 

@@ -46,8 +46,8 @@ def test_global_step_hooks_run_once_per_step_as_for_the_bare_optimizer(cls):
             mine = []
             if wrapped:
                 alm = cls(opt, [ConstraintBlock("a", cones.Zero(), shape=(1,))])
-                alm.register_step_pre_hook(lambda o, a, k: mine.append(("pre", o is alm, len(a))))
-                alm.register_step_post_hook(lambda o, a, k: mine.append(("post", o is alm, len(a))))
+                alm.register_step_pre_hook(lambda o, a, k, mine=mine, alm=alm: mine.append(("pre", o is alm, len(a))))
+                alm.register_step_post_hook(lambda o, a, k, mine=mine, alm=alm: mine.append(("post", o is alm, len(a))))
                 _loop(alm, x)
             else:
                 _loop(opt, x, lagrangian=False)
@@ -141,7 +141,7 @@ def test_updates_and_loads_under_inference_mode_train_on_as_outside_it(cls):
 
 @pytest.mark.parametrize(
     ("index", "row", "times"),
-    [([7, 2, 7], 7, 2), ([9, 3, 3, 9, 9], 3, 2), (list(range(300)) + [5, 5], 5, 3), ([1] * 400, 1, 400)],
+    [([7, 2, 7], 7, 2), ([9, 3, 3, 9, 9], 3, 2), ([*range(300), 5, 5], 5, 3), ([1] * 400, 1, 400)],
     ids=["few rows", "two repeated", "most of the block", "one row over and over"],
 )
 def test_a_chunk_with_a_row_twice_names_the_smallest_repeated_row(index, row, times):
@@ -161,7 +161,8 @@ def _staged_mid_stage(**settings):
     x = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64, requires_grad=True)
     alm = StagedALM(torch.optim.Adam([x], lr=0.05), [
         ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=torch.float64),
-        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=torch.float64)], **settings)  # fmt: skip
+        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=torch.float64),
+    ], **settings)  # fmt: skip
     return x, alm
 
 

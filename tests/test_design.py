@@ -139,7 +139,7 @@ def test_a_method_with_its_own_state_plugs_in_and_round_trips():
     assert alm.penalty("high") == 30.0  # the schedule's 15, doubled by the method's in_force
     _run(x, alm, 3)
     assert alm._state == Counted(3) and alm.state_dict()["counting"] == {"updates": 3}
-    y, other = _case7(method=CountingIALM())
+    _, other = _case7(method=CountingIALM())
     bad = alm.state_dict()
     bad["counting"] = {"updates": 7}
     with pytest.raises(ValueError, match="counting: updates 7 for outer iteration 3"):
