@@ -5,8 +5,9 @@ The toy car: three methods, small
 The paper's experiment at a size that runs in the docs build: the torchrl
 environment, the expert dataset, the three methods through ``HierarchicalALM``
 and their figures. The full comparison (2000 rollouts, 15 × 1000 steps per
-method, four seeds) is ``python -m examples.toy_car``; see
-``examples/toy_car/README.md`` for its measured results.
+method) is ``python -m examples.toy_car``: one seed per run (``--seed``,
+default 0); the README's results repeat it for eight seeds (``--seed 0`` to
+``--seed 7``), see ``examples/toy_car/README.md`` for them.
 """
 
 import dataclasses
@@ -50,7 +51,8 @@ for name, ro in rollouts.items():
 
 # %%
 # Fig. 1 and Fig. 2 of the paper, from these runs.
-figures.environment(rollouts["expert"], rollouts["hierarchical"], demos, cfg, out / "fig1.png")
+caption = "the quick preset shrunk (64×64 MLP, 6 × 250 steps, 200 demonstrations), seed 0"
+figures.environment(rollouts["expert"], rollouts["hierarchical"], demos, cfg, out / "fig1.png", caption=caption)
 plt.figure(figsize=(10, 4))
 plt.imshow(plt.imread(out / "fig1.png"))
 plt.axis("off")

@@ -31,7 +31,7 @@ from .config import Config, TrainConfig, preset
 from .dataset import load_or_generate
 from .evaluate import metrics, required_deceleration, rollout
 from .expert import Expert
-from .train import METHODS, Data, ResumeError, slow_bf16, train, training_seconds
+from .train import METHODS, Data, ResumeError, make_blocks, slow_bf16, train, training_seconds
 
 COLUMNS = {"expert": "Expert Controller", "hierarchical": "Hierarchical IALM",
            "acc_only": "Only Total Acceleration Constraint", "flat": "Both Constraints at Same Level"}  # fmt: skip
@@ -84,20 +84,39 @@ def override(train_cfg: TrainConfig, items: list[str]) -> TrainConfig:
 @contextlib.contextmanager
 def hold(out: Path) -> Iterator[None]:
     """Hold ``out`` for this run (an exclusive lock on ``out/.lock``, released when the process ends, even if it
-    is killed): a second run into the same directory is refused instead of overwriting this one's files."""
+    is killed): a second run into the same directory is refused instead of overwriting this one's files.
+
+    The lock is the operating system's (``flock``) on the open file, not the file's existence: the empty file stays
+    in ``out`` after the run and is harmless, and a killed run's lock goes with its process (never stale).
+    """
     out.mkdir(parents=True, exist_ok=True)
     with (out / ".lock").open("a") as f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise SystemExit(
-                f"another run is writing to {out} (it holds {out / '.lock'}); "
-                "wait for it to finish, or use another --out"
+                f"another run is writing to {out}: a running process holds the lock on {out / '.lock'}. Wait for it "
+                "to finish, or use another --out. (The lock is released when that process exits, even if it is "
+                "killed, so it is never stale; the empty .lock file stays in the directory and need not be deleted.)"
             ) from None
         try:
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def flat_penalties(data: Data, cfg: Config) -> str:
+    """What the flat method's penalties are, with the numbers its report will show (``train.make_blocks``)."""
+    blocks = {b.name: b for b in make_blocks("flat", data, cfg)}
+    ped, acc = blocks["pedestrian"], blocks["total_acc"]
+    n_b, n_a = ped.shape[0], acc.shape[0]
+    gamma_b, gamma_a = ped.penalty(0), acc.penalty(0)
+    if cfg.train.flat_normalization == "per_row":
+        how = (f"pedestrian γ = {gamma_a:g}·n_B/n_A = {gamma_a:g}·{n_b}/{n_a} = {gamma_b:.4g} (flat_normalization="
+               "per_row: under the mean reduction every row of either block weighs the same)")  # fmt: skip
+    else:
+        how = f"pedestrian γ = {gamma_b:g} (flat_normalization=per_block: each block weighs the same in total)"
+    return f"flat: both blocks at priority 0, total_acc γ = {gamma_a:g}, {how}"
 
 
 def write_text(path: Path, text: str) -> None:
@@ -121,10 +140,18 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a training parameter, e.g. --set inner=500")  # fmt: skip
-    ap.add_argument("--no-progress", action="store_true", help="a log line per outer iteration instead of a bar")
+    bar = ap.add_mutually_exclusive_group()
+    bar.add_argument("--progress", dest="progress", action="store_true",
+                     help="a tqdm bar on stderr (the default when stderr is a terminal)")  # fmt: skip
+    bar.add_argument("--no-progress", dest="progress", action="store_false",
+                     help="a log line per outer iteration instead of a bar (the default when stderr is not a "
+                     "terminal, e.g. redirected to a log file)")  # fmt: skip
+    ap.set_defaults(progress=None)
     ap.add_argument("--precision", choices=["fp32", "bf16"], default=None,
                     help="the network precision (= --set precision=...; bf16: autocast)")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.progress is None:  # as tqdm users expect: a bar for a terminal, lines for a log
+        args.progress = sys.stderr.isatty()
 
     torch.set_num_threads(args.threads)
     world = int(os.environ.get("WORLD_SIZE", "1"))  # set by torchrun
@@ -184,9 +211,11 @@ def run(args: argparse.Namespace, cfg: Config, out: Path, world: int, rank: int)
     results["world_size"] = world
     histories = {}
     for method in args.methods:
+        if method == "flat":
+            log(flat_penalties(data, cfg))
         try:
             policy, alm, hist = train(method, data, cfg, args.seed, ckpt=out / f"ckpt-{method}-seed{args.seed}.pt",
-                                      resume=args.resume, progress=not args.no_progress, log=log)  # fmt: skip
+                                      resume=args.resume, progress=args.progress, log=log)  # fmt: skip
         except ResumeError as err:
             raise SystemExit(str(err)) from None
         report = alm.report()  # the same on every rank
@@ -211,12 +240,14 @@ def run(args: argparse.Namespace, cfg: Config, out: Path, world: int, rank: int)
 
     print(table(results))
     write_text(out / "results.json", json.dumps(results, indent=1))
+    caption = figures.run_caption(args.preset, args.seed, cfg.train.precision, args.set)
     if "hierarchical" in rollouts:
-        figures.environment(rollouts["expert"], rollouts["hierarchical"], demos, cfg, out / "fig1_environment.png")
-    figures.acceleration_histograms(rollouts, cfg, out / "fig2_total_acceleration.png")
-    figures.control_histograms(rollouts, out / "fig3_controls.png")
+        figures.environment(rollouts["expert"], rollouts["hierarchical"], demos, cfg, out / "fig1_environment.png",
+                            caption=caption)  # fmt: skip
+    figures.acceleration_histograms(rollouts, cfg, out / "fig2_total_acceleration.png", caption=caption)
+    figures.control_histograms(rollouts, out / "fig3_controls.png", caption=caption)
     write_history(histories, out / "training_history.csv")
-    figures.training_curves(histories, out / "fig4_training_curves.png")
+    figures.training_curves(histories, out / "fig4_training_curves.png", caption=caption)
     log(f"results and figures in {out} ({time.perf_counter() - t0:.0f}s)")
     if world > 1:
         dist.destroy_process_group()

@@ -93,6 +93,34 @@ def test_a_second_run_into_the_same_out_is_refused_while_the_first_holds_it(tmp_
     assert not list(tmp_path.rglob("*.tmp")), "a temporary file was left behind"
 
 
+def test_the_refusal_explains_the_lock_and_a_killed_run_leaves_none(tmp_path):
+    """The message names the lock file and says what a user finding it needs to know; and what it says holds: a
+    run killed with SIGKILL (no cleanup) leaves the file but not the lock, so the next run proceeds."""
+    import signal
+    import subprocess
+    import sys
+
+    from examples.toy_car.__main__ import hold
+
+    holder = ("import sys, time; from pathlib import Path; from examples.toy_car.__main__ import hold\n"
+              "with hold(Path(sys.argv[1])):\n    print('held', flush=True); time.sleep(300)")  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(SystemExit) as refused:
+            main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress", "--methods", "acc_only"])
+        message = str(refused.value)
+        assert f"another run is writing to {tmp_path}" in message and str(tmp_path / ".lock") in message
+        assert "released when that process exits, even if it is killed" in message and "never stale" in message
+        assert "need not be deleted" in message
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert (tmp_path / ".lock").exists()  # the file stays ...
+    with hold(tmp_path):  # ... but the lock went with the killed process
+        pass
+
+
 def test_two_concurrent_runs_into_one_out_one_refused_nothing_corrupt(tmp_path):
     import os
     import subprocess

@@ -48,8 +48,14 @@ def test_blocks_per_method(tmp_path):
     assert set(METHODS) == {"hierarchical", "acc_only", "flat"}
 
 
-def test_cli_end_to_end_tiny(tmp_path, capsys):
+def test_cli_end_to_end_tiny(tmp_path, capsys, monkeypatch):
+    from examples.toy_car import figures
+
+    captions = []
+    caption = figures._caption
+    monkeypatch.setattr(figures, "_caption", lambda fig, text: captions.append(text) or caption(fig, text))
     results = main(["--preset", "tiny", "--out", str(tmp_path), "--no-progress"])
+    assert captions == ["preset tiny, seed 0, fp32"] * 4  # fig1-fig4 say the run they show
     out = capsys.readouterr().out
     assert "| Collision Rate (%) |" in out and "Hierarchical IALM" in out
     saved = json.loads((tmp_path / "results.json").read_text())
@@ -79,6 +85,49 @@ def test_cli_end_to_end_tiny(tmp_path, capsys):
     assert again["methods"]["hierarchical"]["collision_rate"] == saved["methods"]["hierarchical"]["collision_rate"]
     for m in ("hierarchical", "acc_only", "flat"):  # nothing left to train: the first run's time, not this one's 0
         assert again["methods"][m]["train_seconds"] == saved["methods"][m]["train_seconds"] > 0
+
+
+def test_the_flat_penalties_are_described_as_the_code_sets_them(tmp_path):
+    """The flat method's pedestrian penalty is 15·n_B/n_A ("per_row"), not 15: the log line before its training says
+    so with the numbers its report shows."""
+    from examples.toy_car.__main__ import flat_penalties
+
+    data = Data.build(load_or_generate(TINY, tmp_path / "ds", TINY.demos, seed=0))
+    n_a, n_b = data.n, data.ped_rows.numel()
+    gamma_b = {b.name: b for b in make_blocks("flat", data, TINY)}["pedestrian"].penalty(0)
+    assert gamma_b == pytest.approx(15 * n_b / n_a)
+    line = flat_penalties(data, TINY)
+    assert f"pedestrian γ = 15·n_B/n_A = 15·{n_b}/{n_a} = {gamma_b:.4g}" in line and "total_acc γ = 15" in line
+    per_block = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, flat_normalization="per_block"))
+    assert "pedestrian γ = 15 (flat_normalization=per_block" in flat_penalties(data, per_block)
+
+
+def run_cli(out, *flags: str):
+    """``python -m examples.toy_car`` (tiny preset, one method) as a subprocess, its stderr a pipe (not a terminal)."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "examples.toy_car", "--preset", "tiny", "--out", str(out), "--methods", "acc_only",
+           "--threads", "1", *flags]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, capture_output=True, timeout=300, env=env)  # bytes: text mode would turn \r into \n
+    return done.returncode, done.stderr.decode()
+
+
+def test_progress_is_a_line_log_when_stderr_is_not_a_terminal_and_a_bar_on_request(tmp_path):
+    """As tqdm users expect: a log file gets one line per outer iteration, no carriage-return frames; ``--progress``
+    forces the bar, ``--no-progress`` the lines, and the two together are refused."""
+    code, err = run_cli(tmp_path)
+    assert code == 0, err[-3000:]
+    assert "\r" not in err
+    assert [line.split(",")[0] for line in err.split("\n") if ": outer " in line] == [
+        f"acc_only: outer {i}/{TINY.train.outer}" for i in range(1, TINY.train.outer + 1)
+    ]
+    code, err = run_cli(tmp_path, "--progress")
+    assert code == 0, err[-3000:]
+    assert "\racc_only:" in err and ": outer " not in err  # tqdm's frames
+    code, err = run_cli(tmp_path, "--progress", "--no-progress")
+    assert code == 2 and "not allowed with argument" in err
 
 
 def test_summarize_reads_results(tmp_path, capsys):
