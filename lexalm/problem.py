@@ -30,13 +30,10 @@ Shapes = Mapping[str, "tuple[int, ...] | None"]
 
 
 class Settled(NamedTuple):
-    """What the row counts fix once every residual shape is known (:meth:`Problem.settle`).
-
-    Attributes:
-        reference: :math:`N`, the most rows of any block.
-        schedules: The given schedules, the defaults times their level's factor.
-        inverted: :func:`lexalm.weights.inversions`' messages (levels whose rows the given schedules invert).
-    """
+    """What the row counts fix once every residual shape is known (:meth:`Problem.settle`): ``reference``,
+    :math:`N`, the most rows of any block; ``schedules``, the given schedules and the defaults times their level's
+    factor; ``inverted``, :func:`lexalm.weights.inversions`' messages (levels whose rows the given schedules
+    invert)."""
 
     reference: int
     schedules: dict[str, Schedule]
