@@ -456,15 +456,19 @@ class Stages:
         cap = self.caps(len(problem.levels))[stage]
         ran = view.outer.iteration - (state.ends[-1] if state.ends else 0)
         if not evidence and cap is None and ran >= STALL_WARNING:
-            notes.once("stall", f"StagedALM: stage {stage} has not settled after {ran} outer iterations (the "
-                       f"estimate's change {progress.last_change:.3g}, the constraints above missing {missing:.3g}, "
-                       f"tol {self.tol:g}); inexact inner solves never settle to tol: set max_stage_iterations, or "
-                       "solve the inner problems to stationarity")  # fmt: skip
+            notes.once("stall", self._stalled(stage, ran, progress.last_change, missing))
         progress = replace(progress, warned=frozenset(notes.warned))
         state = replace(state, progress=progress, pin=pin, boost=boost)
         if evidence or calm is not None or (cap is not None and ran >= cap):
             return self._end_stage(view, tables, state, calm, evidence, empty, missing, writes)
         return state, writes
+
+    def _stalled(self, stage: int, ran: int, change: float, missing: float) -> str:
+        return (
+            f"StagedALM: stage {stage} has not settled after {ran} outer iterations (the estimate's change "
+            f"{change:.3g}, the constraints above missing {missing:.3g}, tol {self.tol:g}); inexact inner solves "
+            "never settle to tol: set max_stage_iterations, or solve the inner problems to stationarity"
+        )
 
     def _end_stage(
         self,
@@ -693,6 +697,38 @@ class Stages:
         kept = None if params is None else tuple(t.detach().to(p.device, p.dtype).clone() for t, p in zip(params, mine))
         return Pin(out, scale, kept, moved, frozen, rises)
 
+    def _checked_window(
+        self,
+        view: View,
+        masks: Mapping[str, Mapping[str, Any]],
+        window: list,
+        state_dict: Mapping[str, Any],
+        stage: int,
+    ) -> tuple[Mapping[str, Tensor], ...]:
+        """The rows-seen and confirmed masks checked against the saved multipliers' rows, and the calm window's
+        estimate tables, as the estimates table keeps them."""
+        problem = view.problem
+        level = set(problem.levels[stage]) if stage < len(problem.levels) else set()
+        multipliers = state_dict.get("multipliers")
+        lams = {n: multipliers.get(n) if isinstance(multipliers, Mapping) else None for n in level}
+        for key, saved in masks.items():
+            for n, mask in saved.items():
+                lam = lams.get(n)
+                rows = table_shape(problem.blocks[n], tuple(lam.shape))[0] if isinstance(lam, Tensor) else None
+                if n not in level or not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape != (rows,):
+                    raise ValueError(
+                        f"state dict stage evidence {key!r} of {n!r} must be a bool tensor of one entry per row of a "
+                        f"block of stage {stage}'s level, got {mask!r:.80}"
+                    )
+        for snap in window:
+            if set(snap) != level or any(not isinstance(t, Tensor) or not isinstance(lams[n], Tensor)
+                                         or t.numel() != lams[n].numel() for n, t in snap.items()):  # fmt: skip
+                raise ValueError(f"state dict stage window entries must give one estimate table per block of stage "
+                                 f"{stage}'s level ({sorted(level)}), shaped as its multipliers")  # fmt: skip
+        return tuple({n: t.to(view.device, problem.blocks[n].dtype).reshape(
+            table_shape(problem.blocks[n], tuple(lams[n].shape))).clone() for n, t in snap.items()}  # type: ignore
+            for snap in window)  # fmt: skip
+
     def _checked_evidence(
         self, view: View, stages: Mapping[str, Any], state_dict: Mapping[str, Any], stage: int
     ) -> tuple[Progress, dict[int, Capped], dict[int, float]]:
@@ -715,27 +751,7 @@ class Stages:
         for what, levels in (("capped", caps), ("calm", calm)):
             if any(not 0 <= k < stage for k in levels):
                 raise ValueError(f"state dict marks levels {sorted(levels)} {what}; stages before {stage} have ended")
-        problem = view.problem
-        level = set(problem.levels[stage]) if stage < len(problem.levels) else set()
-        multipliers = state_dict.get("multipliers")
-        lams = {n: multipliers.get(n) if isinstance(multipliers, Mapping) else None for n in level}
-        for key, saved in masks.items():
-            for n, mask in saved.items():
-                lam = lams.get(n)
-                rows = table_shape(problem.blocks[n], tuple(lam.shape))[0] if isinstance(lam, Tensor) else None
-                if n not in level or not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape != (rows,):
-                    raise ValueError(
-                        f"state dict stage evidence {key!r} of {n!r} must be a bool tensor of one entry per row of a "
-                        f"block of stage {stage}'s level, got {mask!r:.80}"
-                    )
-        for snap in window:
-            if set(snap) != level or any(not isinstance(t, Tensor) or not isinstance(lams[n], Tensor)
-                                         or t.numel() != lams[n].numel() for n, t in snap.items()):  # fmt: skip
-                raise ValueError(f"state dict stage window entries must give one estimate table per block of stage "
-                                 f"{stage}'s level ({sorted(level)}), shaped as its multipliers")  # fmt: skip
-        snaps = tuple({n: t.to(view.device, problem.blocks[n].dtype).reshape(
-            table_shape(problem.blocks[n], tuple(lams[n].shape))).clone() for n, t in snap.items()}  # type: ignore
-            for snap in window)  # fmt: skip
+        snaps = self._checked_window(view, masks, window, state_dict, stage)
         seen, confirmed = ({n: m.cpu().clone() for n, m in masks[key].items()} for key in ("seen", "confirmed"))
         grad = None if grad is None else float(grad)
         return Progress(seen, confirmed, grad, grad_max, last_change, warned, snaps, missing), caps, calm
