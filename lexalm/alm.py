@@ -110,11 +110,12 @@ class HierarchicalALM(WrappedOptimizer):
             raise TypeError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
         if isinstance(optimizer, HierarchicalALM):
             raise TypeError("optimizer is already a HierarchicalALM; wrap the base optimizer once")
-        problem = Problem(blocks, check_weights=flag(check_schedules, "check_schedules"))
+        method = IALM() if method is None else method
+        problem = Problem(blocks, check_weights=flag(check_schedules, "check_schedules") and method.schedules)
         self.feasibility_tol = positive_finite(feasibility_tol, "feasibility_tol")
         self.check_values = flag(check_values, "check_values")
         super().__init__(optimizer)
-        self._problem, self._method = problem, IALM() if method is None else method
+        self._problem, self._method = problem, method
         self._process_group, self._sync = process_group, sync_for(process_group)
         if device is None:
             device = next((p.device for g in optimizer.param_groups for p in g["params"]), torch.device("cpu"))
@@ -126,9 +127,10 @@ class HierarchicalALM(WrappedOptimizer):
         self._gradient: Tensor | None = None  # the squared gradient norm at the last step, if the method observes it
         start = plans.start(self._now(), multipliers or {})
         self._apply(start)
-        levels = [[(n, problem.given[n]) for n in level] for level in problem.levels]
-        for msg in [*(check_hierarchy(levels) if check_schedules else ()), *problem.overflows(not check_schedules)]:
-            warnings.warn(msg, ScheduleWarning, stacklevel=2)
+        if self._method.schedules:  # (a method of its own penalties has no schedule to check)
+            levels = [[(n, problem.given[n]) for n in level] for level in problem.levels]
+            for msg in [*(check_hierarchy(levels) if check_schedules else ()), *problem.overflows(not check_schedules)]:
+                warnings.warn(msg, ScheduleWarning, stacklevel=2)
         plans.warn(start.settled)
 
     # ------------------------------------------------------------------ accessors

@@ -29,7 +29,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
-__all__ = ["Box", "Cone", "ConvexSet", "Nonnegative", "Nonpositive", "SecondOrder", "Zero"]
+__all__ = ["Box", "Cone", "ConvexSet", "Enlarged", "Nonnegative", "Nonpositive", "SecondOrder", "Zero"]
 
 
 def row_norms(x: Tensor) -> Tensor:
@@ -272,3 +272,42 @@ class Box(ConvexSet):
             return repr(b) if isinstance(b, float) else f"tensor{tuple(b.shape)}"
 
         return f"Box(lower={fmt(self.lower)}, upper={fmt(self.upper)})"
+
+
+class Enlarged(ConvexSet):
+    r"""A set enlarged by a ball, row by row: :math:`\{c_r : \operatorname{dist}(c_r, \mathcal K) \le \rho_r\}`.
+
+    The Minkowski sum :math:`\mathcal K \oplus B(\rho_r)` of each row, a closed convex set with
+
+    .. math:: P(z) = P_{\mathcal K}(z) + \min\Bigl(1, \frac{\rho_r}{\lVert z - P_{\mathcal K}(z)\rVert}\Bigr)\,
+              \bigl(z - P_{\mathcal K}(z)\bigr),
+
+    the norm over a row's trailing dims (as :meth:`ConvexSet.violation`). It is how a level whose least violation
+    is known becomes a *feasible* constraint: "violate no row by more than its share of the least violation"
+    (:class:`lexalm.shift.ShiftAware`). With :math:`\rho_r` the rows' optimal shifts exactly, the points of the
+    level's solution set are those of the enlarged set (the least violation is reached nowhere else).
+
+    Args:
+        cone: :math:`\mathcal K`.
+        radius: :math:`\rho_r \ge 0`, one per row (shape ``(R,)``).
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones
+        >>> cones.Enlarged(cones.Nonpositive(), torch.tensor([1.0, 1.0])).project(torch.tensor([3.0, -2.0])).tolist()
+        [1.0, -2.0]
+    """
+
+    def __init__(self, cone: ConvexSet, radius: Tensor) -> None:
+        self.cone, self.radius = cone, radius
+        self.event_ndim = cone.event_ndim
+
+    def project(self, z: Tensor) -> Tensor:
+        p = self.cone.project(z)
+        d = z - p
+        n = row_norms(d) if d.ndim > 0 else d.abs()
+        scale = torch.clamp(self.radius.to(z.dtype) / n.clamp_min(torch.finfo(z.dtype).tiny), max=1.0)
+        return p + scale.reshape(scale.shape + (1,) * (d.ndim - scale.ndim)) * d
+
+    def __repr__(self) -> str:
+        return f"Enlarged({self.cone!r}, radius=tensor{tuple(self.radius.shape)})"

@@ -86,9 +86,11 @@ class Method(Protocol[S]):
     """An ALM's algorithm (see the module text). ``name``: what state dicts record of it (a state dict of another
     method is refused); ``key``: the state-dict entry its state goes in (``None``: it has none); ``tables``: the
     kinds of per-row table it owns (the store dumps, checks and moves them); ``observes_steps``: the ALM keeps the
-    squared gradient norm of each step for :meth:`advance`."""
+    squared gradient norm of each step for :meth:`advance`; ``schedules``: whether its penalties follow the blocks'
+    schedules (then ``check_schedules`` checks them)."""
 
     name: str
+    schedules: bool
     key: str | None
     tables: tuple[str, ...]
     observes_steps: bool
@@ -97,8 +99,8 @@ class Method(Protocol[S]):
         """The state of a new run (raises ``ValueError`` on settings that do not fit the problem)."""
         ...
 
-    def in_force(self, state: S, penalties: Mapping[str, float]) -> dict[str, float]:
-        """The penalties in use, from the schedules' ``penalties``."""
+    def in_force(self, view: View, state: S, penalties: Mapping[str, float]) -> dict[str, float]:
+        """The penalties in use, from the schedules' ``penalties`` (``view.settled``: the weights they come with)."""
         ...
 
     def objective_term(self, view: View, state: S, objective: Tensor) -> Tensor: ...
@@ -146,6 +148,7 @@ class IALM:
     """
 
     name = "IALM"
+    schedules = True
     key = None
     tables: tuple[str, ...] = ()
     observes_steps = False
@@ -153,7 +156,7 @@ class IALM:
     def initial(self, problem: Problem) -> None:
         return None
 
-    def in_force(self, state: None, penalties: Mapping[str, float]) -> dict[str, float]:
+    def in_force(self, view: View, state: None, penalties: Mapping[str, float]) -> dict[str, float]:
         return dict(penalties)
 
     def objective_term(self, view: View, state: None, objective: Tensor) -> Tensor:

@@ -100,8 +100,8 @@ class Now:
     def in_force(self, state: Any, i: int, settled: Settled | None) -> dict[str, float]:
         """The method's penalties at outer iteration ``i`` with ``state`` (``settled``'s schedules where it settles
         now)."""
-        schedules = settled.schedules if settled is not None else self.view.schedules()
-        return self.method.in_force(state, self.view.problem.penalties_at(i, schedules))
+        view = self.view if settled is None else replace(self.view, settled=settled)
+        return self.method.in_force(view, state, self.view.problem.penalties_at(i, view.schedules()))
 
     def writer(self) -> Writer:
         """Who writes this ALM's state dicts (its class, its method's name, its base optimizer's class)."""

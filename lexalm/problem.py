@@ -33,11 +33,12 @@ class Settled(NamedTuple):
     """What the row counts fix once every residual shape is known (:meth:`Problem.settle`): ``reference``,
     :math:`N`, the most rows of any block; ``schedules``, the given schedules and the defaults times their level's
     factor; ``inverted``, :func:`lexalm.weights.inversions`' messages (levels whose rows the given schedules
-    invert)."""
+    invert); ``factors``, each level's factor (:func:`lexalm.weights.level_factors`)."""
 
     reference: int
     schedules: dict[str, Schedule]
     inverted: list[str]
+    factors: tuple[float, ...] = ()
 
 
 class Problem:
@@ -100,7 +101,8 @@ class Problem:
             for n, s in self.given.items()
         }
         check = self.check_weights and len(self.levels) > 1
-        return Settled(reference, schedules, inversions(self.levels, self.blocks, schedules, rows) if check else [])
+        inverted = inversions(self.levels, self.blocks, schedules, rows) if check else []
+        return Settled(reference, schedules, inverted, tuple(factor))
 
     def overflows(self, defaults_only: bool = False) -> list[str]:
         """A message naming the blocks whose schedule leaves their table's dtype within

@@ -69,7 +69,7 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import functional as F
-from ._checks import bounded_int, caller_level, finite_real, positive_finite, positive_int
+from ._checks import bounded_int, caller_level, finite_real, flag, positive_finite, positive_int
 from .alm import HierarchicalALM
 from .block import ConstraintBlock
 from .cones import row_norms
@@ -209,6 +209,32 @@ class StagedState:
     pin: Pin | None = None
     boost: float = 1.0
 
+    def to(self, device: torch.device) -> StagedState:
+        pin = self.pin
+        if pin is not None:
+            pin = replace(pin, combination={n: t.to(device) for n, t in pin.combination.items()})
+        return replace(self, progress=self.progress.to(device), pin=pin)
+
+    def dump(self) -> dict[str, Any]:
+        """The entries of a state dict (:meth:`Stages.check_saved` reads them back)."""
+        progress, pin = self.progress, self.pin
+        return {
+            "stage": self.stage,
+            "stage_ends": list(self.ends),
+            "evidence": {"grad": progress.grad, "grad_max": progress.grad_max, "last_change": progress.last_change,
+                         "warned": sorted(progress.warned), "missing": progress.missing,
+                         "seen": {n: m.clone() for n, m in progress.seen.items()},
+                         "confirmed": {n: m.clone() for n, m in progress.confirmed.items()}},
+            "capped": {str(k): list(v) for k, v in self.capped.items()},
+            "calm": {str(k): v for k, v in self.calm.items()},
+            "window": [{n: t.clone() for n, t in snap.items()} for snap in progress.window],
+            "boost": self.boost,
+            "pin": None if pin is None else {
+                "combination": {n: t.clone() for n, t in pin.combination.items()}, "scale": pin.scale,
+                "params": None if pin.params is None else [t.clone() for t in pin.params],
+                "moved": pin.moved, "frozen": pin.frozen, "rises": pin.rises},
+        }  # fmt: skip
+
 
 class _Notes:
     """The warnings of one update, each kind once per stage (``"gradients"`` once per run)."""
@@ -268,9 +294,13 @@ class Stages:
             follows the stationarity test (``grad_tol``), not the optimizer: a few steps of SGD or Adam never pass it,
             but a full-batch SGD run to its gradient tolerance does, and a fixed step can then be too long for the
             raised penalty (give ``max_penalty=penalty``); in float32 a ``grad_tol`` of 1e-6 is seldom met.
+        raise_last: Raise the last stage's penalty too, by the same rule (off by default: the shifted problem's ALM
+            then keeps ``penalty``): an answer whose multipliers are large (a steep trade-off with the objective)
+            builds them at :math:`\gamma` times the violation per update, slowly at a bounded penalty.
     """
 
     name = "Stages"
+    schedules = True
     key = "stages"
     tables = ("shifts", "estimates")
     observes_steps = True
@@ -287,7 +317,9 @@ class Stages:
         rtol: float = 1e-2,
         max_stage_iterations: int | Sequence[int] | None = None,
         max_penalty: float | None = None,
+        raise_last: bool = False,
     ) -> None:
+        self.raise_last = flag(raise_last, "raise_last")
         self.stage_penalty = positive_finite(penalty, "penalty")
         self.max_penalty = MAX_BOOST * self.stage_penalty if max_penalty is None else positive_finite(
             max_penalty, "max_penalty")  # fmt: skip
@@ -332,7 +364,7 @@ class Stages:
         caps = self.max_stage_iterations
         return {"penalty": self.stage_penalty, "max_penalty": self.max_penalty, "distance_weight": self.distance_weight,
                 "objective_weight": self.objective_weight, "tol": self.tol, "grad_tol": self.grad_tol,
-                "window": self.window, "rtol": self.rtol,
+                "window": self.window, "rtol": self.rtol, "raise_last": self.raise_last,
                 "max_stage_iterations": list(caps) if isinstance(caps, Sequence) else caps}  # fmt: skip
 
     def _check_settings(self, saved: object, levels: int) -> None:
@@ -361,7 +393,7 @@ class Stages:
         self.caps(len(problem.levels))  # (the caps must fit the levels)
         return StagedState()
 
-    def in_force(self, state: StagedState, penalties: Mapping[str, float]) -> dict[str, float]:
+    def in_force(self, view: View, state: StagedState, penalties: Mapping[str, float]) -> dict[str, float]:
         return dict(penalties) if state.boost == 1.0 else {n: state.boost * v for n, v in penalties.items()}
 
     def objective_term(self, view: View, state: StagedState, objective: Tensor) -> Tensor:
@@ -414,8 +446,14 @@ class Stages:
                 return Advance(state, tuple(writes))
             progress, stationary = state.progress.stationary(self._gradient(view, gradient, notes), self.grad_tol)
             pin, grown = self._grow_pin(view, tables, state.pin, stationary)
+            boost = state.boost
+            if self.raise_last and progress.grad is not None and progress.grad <= self.grad_tol:
+                missing = _largest(c.gap for chunks in results.values() for c in chunks if c.gap is not None)
+                boost, progress = self._raised(view.problem, progress.missing, missing, boost), replace(
+                    progress, missing=missing)  # fmt: skip
             progress = replace(progress, warned=frozenset(notes.warned))
-            return Advance(replace(state, progress=progress, pin=pin), (*writes, *grown), tuple(notes.notes))
+            state = replace(state, progress=progress, pin=pin, boost=boost)
+            return Advance(state, (*writes, *grown), tuple(notes.notes))
         state, more = self._advance_stage(view, tables, state, results, gradient, notes)
         return Advance(state, (*writes, *more), tuple(notes.notes))
 
@@ -431,9 +469,7 @@ class Stages:
         problem, stage = view.problem, state.stage
         level = problem.levels[stage]
         gaps = {n: [c for c in chunks if c.gap is not None] for n, chunks in results.items()}
-        above = [c.gap.amax() for n, chunks in gaps.items() if problem.level_of[n] < stage for c in chunks
-                 if c.gap.numel()]  # fmt: skip
-        missing = float(torch.stack(above).amax()) if above else 0.0  # what the shifted constraints still miss
+        missing = _largest(c.gap for n, chunks in gaps.items() if problem.level_of[n] < stage for c in chunks)
         shapes = {n: table_shape(problem.blocks[n], tables.shape(n)) for n in level}  # type: ignore[arg-type]
         progress, given, full = state.progress.see({n: [(c.index, c.gap) for c in gaps[n]] for n in level}, shapes,
                                                    self.tol)  # fmt: skip
@@ -605,32 +641,12 @@ class Stages:
         return out
 
     def to(self, state: StagedState, device: torch.device) -> StagedState:
-        pin = state.pin
-        if pin is not None:
-            pin = replace(pin, combination={n: t.to(device) for n, t in pin.combination.items()})
-        return replace(state, progress=state.progress.to(device), pin=pin)
+        return state.to(device)
 
     # ------------------------------------------------------------------ checkpoints
     def dump(self, state: StagedState) -> dict[str, Any]:
-        """The stage, its history and evidence (the shift and estimate tables are the ALM's to add)."""
-        progress, pin = state.progress, state.pin
-        return {
-            "settings": self.settings(),
-            "stage": state.stage,
-            "stage_ends": list(state.ends),
-            "evidence": {"grad": progress.grad, "grad_max": progress.grad_max, "last_change": progress.last_change,
-                         "warned": sorted(progress.warned), "missing": progress.missing,
-                         "seen": {n: m.clone() for n, m in progress.seen.items()},
-                         "confirmed": {n: m.clone() for n, m in progress.confirmed.items()}},
-            "capped": {str(k): list(v) for k, v in state.capped.items()},
-            "calm": {str(k): v for k, v in state.calm.items()},
-            "window": [{n: t.clone() for n, t in snap.items()} for snap in progress.window],
-            "boost": state.boost,
-            "pin": None if pin is None else {
-                "combination": {n: t.clone() for n, t in pin.combination.items()}, "scale": pin.scale,
-                "params": None if pin.params is None else [t.clone() for t in pin.params],
-                "moved": pin.moved, "frozen": pin.frozen, "rises": pin.rises},
-        }  # fmt: skip
+        """The settings, the stage, its history and evidence (the shift and estimate tables are the ALM's to add)."""
+        return {"settings": self.settings(), **state.dump()}
 
     def check_saved(self, view: View, saved: Mapping[str, Any], state_dict: Mapping[str, Any]) -> StagedState:
         """The stage part of a state dict, checked (the multipliers were checked before it)."""
@@ -652,11 +668,11 @@ class Stages:
         progress, capped, calm = self._checked_evidence(view, saved, state_dict, stage)
         pin = self._checked_pin(view, saved.get("pin"), state_dict, stage)
         boost = saved.get("boost", 1.0)  # (absent in older state dicts: none raised)
-        top = self.max_penalty / self.stage_penalty if stage < levels else 1.0  # (the last stage: none)
+        top = self.max_penalty / self.stage_penalty if stage < levels or self.raise_last else 1.0
         if isinstance(boost, bool) or not isinstance(boost, (int, float)) or not 1 <= boost <= top:
             raise ValueError(f"the state dict's stage {stage} penalty is {boost!r} times penalty; this StagedALM "
                              f"allows 1 to {top:g} there (max_penalty {self.max_penalty:g}, penalty "
-                             f"{self.stage_penalty:g}; the last stage is never raised)")  # fmt: skip
+                             f"{self.stage_penalty:g}{'' if self.raise_last else '; the last stage is never raised'})")
         return StagedState(stage, tuple(ends), progress, capped, calm, pin, float(boost))
 
     def _checked_pin(self, view: View, saved: object, state_dict: Mapping[str, Any], stage: int) -> Pin | None:
@@ -853,6 +869,12 @@ for _setting in ("stage_penalty", "max_penalty", "distance_weight", "objective_w
                  "rtol"):  # fmt: skip
     setattr(StagedALM, _setting, property(lambda self, _s=_setting: getattr(self._method, _s),
                                           doc=f"The :class:`Stages` setting ``{_setting}``."))  # fmt: skip
+
+
+def _largest(gaps: Iterable[Tensor]) -> float:
+    """The largest entry of any of ``gaps`` (0 for none)."""
+    tops = [g.amax() for g in gaps if g.numel()]
+    return float(torch.stack(tops).amax()) if tops else 0.0
 
 
 def _per_level(caps: object, levels: int) -> object:
