@@ -12,6 +12,7 @@ from .block import ConstraintBlock
 from .method import IALM
 from .report import BlockReport, LevelReport, Report
 from .schedules import ScheduleWarning
+from .shift import ShiftAware
 from .staged import StagedALM
 from .update import OuterUpdate
 
@@ -29,6 +30,7 @@ __all__ = [
     "OuterUpdate",
     "Report",
     "ScheduleWarning",
+    "ShiftAware",
     "StagedALM",
     "__version__",
     "cones",

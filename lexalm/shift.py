@@ -67,7 +67,7 @@ from .multipliers import Checked
 from .problem import Problem
 from .report import RowStats
 from .residuals import Rows, table_shape
-from .staged import Calm, Progress, StagedState, Stages, _largest, _Notes, _row_max_abs
+from .stages import Calm, Notes, Progress, StagedState, Stages, largest, row_max_abs
 from .state import Decision
 from .tables import TablesView, Write
 from .update import ChunkResult
@@ -241,7 +241,7 @@ class ShiftAware:
                 left = F.shift_estimate(c, lam, gamma, cone)  # what the enlarged constraint still misses
                 s = view.tables.gather("shifts", name, rows)
                 stats = RowStats.of(block.cone.displacement(c), s + left)
-                return ChunkResult(rows.index, new, stats, gap=_row_max_abs(left))
+                return ChunkResult(rows.index, new, stats, gap=row_max_abs(left))
         if level == stage and not state.exact:
             lam = view.tables.gather("multipliers", name, rows)
             with torch.no_grad():
@@ -249,7 +249,7 @@ class ShiftAware:
                 held = state.phase == "hold"
                 new = lam.to(block.dtype, copy=True) if held else F.multiplier_update(c, lam, gamma, block.cone)
                 estimate = F.shift_estimate(c, lam, gamma, block.cone).to(block.dtype)
-                change = _row_max_abs(estimate - view.tables.gather("estimates", name, rows))
+                change = row_max_abs(estimate - view.tables.gather("estimates", name, rows))
                 stats = RowStats.of(block.cone.displacement(c), estimate)
                 return ChunkResult(rows.index, new.to(block.dtype), stats, estimate=estimate, gap=change)
         return self.stages(view).evaluate(view, state.stages, name, rows)
@@ -278,7 +278,7 @@ class ShiftAware:
             freezes = tuple((k, view.outer.iteration, "exact") for k in range(before, done.state.stage))
             return Advance(replace(state, stages=done.state, freezes=state.freezes + freezes), done.writes,
                            done.notes)  # fmt: skip
-        notes = _Notes(state.stages.progress.warned)
+        notes = Notes(state.stages.progress.warned)
         grad = self.stages(view)._gradient(view, gradient, notes)
         progress = replace(state.stages.progress, warned=frozenset(notes.warned))
         progress, _ = progress.stationary(grad, self.GRAD_TOL)
@@ -312,7 +312,7 @@ class ShiftAware:
                   for w in (Write.allocate("estimates", n, view.tables.shape(n)),
                             Write.rows("estimates", n, c.index, c.estimate))]  # fmt: skip
         tables = view.tables.then(writes)
-        missing = _largest(c.gap for n, chunks in results.items() if problem.level_of[n] < stage for c in chunks
+        missing = largest(c.gap for n, chunks in results.items() if problem.level_of[n] < stage for c in chunks
                            if c.gap is not None)  # fmt: skip
         violation = max((float(c.stats.values[1]) for n in level for c in results.get(n, [])), default=0.0)
         if all(table_rows(problem.blocks[n], tables.shape(n)) == 0 for n in level):  # type: ignore[arg-type]
@@ -329,7 +329,7 @@ class ShiftAware:
         hold = (*state.hold, {n: v.clone() for n, v in estimates.items() if v is not None})[-self.hold :]
         state = replace(state, hold=hold)
         calm = _calm(hold, self.hold, tol, self.rtol, missing)
-        return (self._freeze(view, tables, state, calm, "hold", writes) if calm is not None else (state, writes))
+        return self._freeze(view, tables, state, calm, "hold", writes) if calm is not None else (state, writes)
 
     def _freeze(
         self, view: View, tables: TablesView, state: ShiftState, calm: Calm | None, why: str, writes: list[Write]

@@ -117,7 +117,7 @@ class CountingIALM(IALM):
     def initial(self, problem):
         return Counted(0)
 
-    def in_force(self, state, penalties):
+    def in_force(self, view, state, penalties):
         return {n: 2 * v for n, v in penalties.items()}
 
     def advance(self, view, state, results, gradient):
