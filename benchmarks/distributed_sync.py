@@ -20,7 +20,7 @@ import time
 import torch
 import torch.distributed as dist
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 from lexalm.distributed import Sync
 
 ROWS, REPS = 320_000, 20
@@ -69,7 +69,7 @@ def main() -> None:
         x = torch.zeros(1, requires_grad=True)
         return HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
             ConstraintBlock("rows", cones.Nonpositive(), penalty=1.0, shape=(ROWS,))], process_group=group,
-            check_schedules=False)  # fmt: skip
+            check_schedules=False, method=IALM())  # fmt: skip
 
     synced, local = alm("auto"), alm(None)
     t_synced = timed(lambda: synced.update_multipliers({"rows": (new, index)}))

@@ -21,7 +21,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from practical import PROBLEMS
 
-from lexalm import ConstraintBlock, HierarchicalALM, StagedALM
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, StagedALM
 
 
 def exact_mse(shift: float = 0.3) -> float:
@@ -68,7 +68,8 @@ def run(seed: int, make, outer: int = 30, inner: int = 200):
 def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     makes = {
-        "HierarchicalALM (defaults)": lambda o, b: HierarchicalALM(o, b),
+        "HierarchicalALM (defaults: ShiftAware)": lambda o, b: HierarchicalALM(o, b),
+        "HierarchicalALM, method=IALM()": lambda o, b: HierarchicalALM(o, b, method=IALM()),
         "StagedALM (defaults)": lambda o, b: StagedALM(o, b),
         "StagedALM, penalty 300": lambda o, b: StagedALM(o, b, penalty=300.0),
         "StagedALM, stages of 5, objective kept": lambda o, b: StagedALM(

@@ -8,7 +8,7 @@ schedule (the cache is emptied before each round: a fresh process).
 import pytest
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules, weights
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones, schedules, weights
 
 
 def fresh():
@@ -26,7 +26,7 @@ def build(check: bool):
                 ConstraintBlock("top", cones.Nonnegative(), priority=0, shape=(1,)),
                 ConstraintBlock("mid", cones.Nonpositive(), priority=1, shape=(200,)),
                 ConstraintBlock("low", cones.Zero(), priority=2, shape=(100,)),
-            ], check_schedules=check)  # fmt: skip
+            ], check_schedules=check, method=IALM())  # fmt: skip
 
     return run
 

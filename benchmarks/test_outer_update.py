@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 
 N = 320_000
 
@@ -13,12 +13,15 @@ def residuals():
     return torch.randn(N, generator=g), torch.randn(N // 16, generator=g)
 
 
-def lexalm_update():
+def lexalm_update(default: bool = False):
+    """The paper's method (the bare expression's math), or with ``default`` lexalm's default (its open level's
+    update: multipliers, shift estimates and the calm window's bookkeeping)."""
     x = torch.zeros(1, requires_grad=True)
+    ped = 15.0 if not default else None
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
-        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N // 16,)),
-    ], check_schedules=False)  # fmt: skip
+        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=ped, shape=(N // 16,)),
+    ], check_schedules=False, **({} if default else {"method": IALM()}))  # fmt: skip
     acc, ped = residuals()
     idx_acc, idx_ped = torch.arange(N), torch.arange(N // 16)
 
@@ -50,9 +53,9 @@ def bare_update():
     return update
 
 
-@pytest.mark.parametrize("impl", ["bare", "lexalm"])
+@pytest.mark.parametrize("impl", ["bare", "lexalm", "lexalm default"])
 def test_outer_update(benchmark, impl):
-    step = {"bare": bare_update, "lexalm": lexalm_update}[impl]()
+    step = {"bare": bare_update, "lexalm": lexalm_update, "lexalm default": lambda: lexalm_update(True)}[impl]()
     benchmark.group = "outer update, 320k + 20k indexed rows"
     benchmark(step)
 
@@ -66,7 +69,8 @@ def chunked_update(table_rows: int | None):
     n = table_rows or CHUNK * CHUNKS
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
-        ConstraintBlock("r", cones.Nonpositive(), shape=(n,), penalty=1.0)], check_schedules=False)  # fmt: skip
+        ConstraintBlock("r", cones.Nonpositive(), shape=(n,), penalty=1.0)],
+        check_schedules=False, method=IALM())  # fmt: skip
     g = torch.Generator().manual_seed(0)
     values, rows = torch.randn(CHUNK * CHUNKS, generator=g), torch.randperm(n, generator=g)[: CHUNK * CHUNKS]
 

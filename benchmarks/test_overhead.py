@@ -8,7 +8,7 @@ Each benchmark times one training step; ratios are formed side by side in one ru
 import pytest
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 
 # ---------------------------------------------------------------- (a) tiny problem
 C = torch.tensor([1.0, 2.0, 3.0])
@@ -18,13 +18,17 @@ def tiny_residuals(x):
     return {"a": (x[:2].sum() - 2).reshape(1), "b": torch.stack([x[0] + x[1], x[2] + 1]), "c": (x[2] - 5).reshape(1)}
 
 
-def tiny_lexalm():
+def tiny_lexalm(default: bool = False):
+    """The paper's method (the hand loop's math), or with ``default`` lexalm's default with every level frozen
+    (three witness updates: each level's term is then its enlarged set's, the most a step computes)."""
     x = torch.zeros(3, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.01), [
         ConstraintBlock("a", cones.Nonnegative(), priority=0, shape=(1,)),
         ConstraintBlock("b", cones.Nonpositive(), priority=1, shape=(2,)),
         ConstraintBlock("c", cones.Zero(), priority=2, shape=(1,)),
-    ], check_schedules=False)  # fmt: skip
+    ], check_schedules=False, **({} if default else {"method": IALM()}))  # fmt: skip
+    for _ in range(3 if default else 0):
+        alm.update_multipliers({"a": torch.zeros(1), "b": torch.zeros(2), "c": torch.zeros(1)})
 
     def step():
         loss = 0.5 * (x - C).square().sum()
@@ -93,9 +97,11 @@ def tiny_cooper():
     return step
 
 
-@pytest.mark.parametrize("impl", ["hand", "lexalm", "cooper"])
+@pytest.mark.parametrize("impl", ["hand", "lexalm", "lexalm default", "cooper"])
 def test_tiny_step(benchmark, impl):
-    step = {"hand": tiny_hand, "lexalm": tiny_lexalm, "cooper": tiny_cooper}[impl]()
+    makers = {"hand": tiny_hand, "lexalm": tiny_lexalm, "lexalm default": lambda: tiny_lexalm(default=True),
+              "cooper": tiny_cooper}  # fmt: skip
+    step = makers[impl]()
     benchmark.group = "tiny step"
     benchmark(step)
 
@@ -113,12 +119,19 @@ def mlp():
     return torch.nn.Sequential(*layers, torch.nn.Linear(width, 2))
 
 
-def mlp_alm(opt: torch.optim.Optimizer) -> HierarchicalALM:
-    """The toy car's two blocks over the MLP benchmark's rows: B (braking) at priority 0, A (acceleration) at 1."""
-    return HierarchicalALM(opt, [
-        ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
-        ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
-    ])  # fmt: skip
+def mlp_alm(opt: torch.optim.Optimizer, default: bool = False) -> HierarchicalALM:
+    """The toy car's two blocks over the MLP benchmark's rows: B (braking) at priority 0, A (acceleration) at 1;
+    the paper's method (the hand loop's math), or with ``default`` lexalm's default with both levels frozen."""
+    if not default:
+        return HierarchicalALM(opt, [
+            ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
+            ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,)),
+        ], method=IALM())  # fmt: skip
+    alm = HierarchicalALM(opt, [ConstraintBlock("ped", cones.Nonpositive(), priority=0, shape=(N,)),
+                                ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,))])  # fmt: skip
+    for _ in range(2):  # witnesses: both levels frozen
+        alm.update_multipliers({"ped": torch.zeros(N), "acc": torch.zeros(N)})
+    return alm
 
 
 def mlp_setup():
@@ -132,9 +145,9 @@ def mlp_setup():
     return net, opt, obs, target, v, index, vis
 
 
-def mlp_lexalm():
+def mlp_lexalm(default: bool = False):
     net, opt, obs, target, v, index, vis = mlp_setup()
-    alm = mlp_alm(opt)
+    alm = mlp_alm(opt, default)
 
     def step():
         pred = net(obs)
@@ -194,8 +207,10 @@ def mlp_hand():
     return step
 
 
-@pytest.mark.parametrize("impl", ["hand", "lexalm", "lexalm compiled"])
+@pytest.mark.parametrize("impl", ["hand", "lexalm", "lexalm default", "lexalm compiled"])
 def test_mlp_step(benchmark, impl):
-    step = {"hand": mlp_hand, "lexalm": mlp_lexalm, "lexalm compiled": mlp_lexalm_compiled}[impl]()
+    makers = {"hand": mlp_hand, "lexalm": mlp_lexalm, "lexalm default": lambda: mlp_lexalm(default=True),
+              "lexalm compiled": mlp_lexalm_compiled}  # fmt: skip
+    step = makers[impl]()
     benchmark.group = "toy-car MLP step"
     benchmark.pedantic(step, rounds=15, warmup_rounds=2)

@@ -27,11 +27,12 @@ from ._checks import flag, positive_finite
 from .block import ConstraintBlock
 from .checkpoint import FORMAT_VERSION, dump_outer
 from .distributed import sync_for
-from .method import IALM, Method, View
+from .method import Method, View
 from .problem import Problem
 from .report import Report, build
 from .residuals import Residual, Rows, check_values
 from .schedules import ScheduleWarning, check_hierarchy
+from .shift import ShiftAware
 from .state import OuterState, Penalties
 from .stopping import grad_sq_norm
 from .tables import Tables
@@ -45,13 +46,16 @@ class HierarchicalALM(WrappedOptimizer):
     r"""The hierarchical inexact augmented Lagrangian method around any torch optimizer.
 
     Blocks of equal ``priority`` form a level; level 0 (the smallest priority)
-    is the most important. When the penalty ratio between each level and the
-    one above tends to 0 and every level has :math:`\sum_i\gamma_i=\infty`,
-    the iterates of a convex problem converge to the lexicographic
+    is the most important. The iterates tend to the lexicographic
     closest-feasible problem: the top level satisfied (or its violation
     minimized, if it is infeasible itself), then the next level's violation
-    minimized, and so on, then the objective. With all blocks at one level this
-    is exactly the flat inexact ALM.
+    minimized, and so on, then the objective. How is the ``method``'s: by
+    default :class:`~lexalm.ShiftAware` finds each level's least violation top
+    down and then solves the shifted, feasible problem with bounded penalties;
+    ``method=lexalm.IALM()`` is the paper's Algorithm 1, which converges there
+    when the penalty ratio between each level and the one above tends to 0 and
+    every level has :math:`\sum_i\gamma_i=\infty` (the blocks' schedules).
+    With all blocks at one level the paper's method is exactly the flat inexact ALM.
 
     It is a :class:`torch.optim.Optimizer`: ``step``, ``zero_grad``,
     ``param_groups``, ``state`` and ``add_param_group`` are the base optimizer's,
@@ -60,7 +64,9 @@ class HierarchicalALM(WrappedOptimizer):
     Args:
         optimizer: The base optimizer, already built on the model's parameters.
         blocks: The constraint blocks (unique names).
-        method: The algorithm (:mod:`lexalm.method`); default: the paper's :class:`~lexalm.method.IALM`.
+        method: The algorithm (:mod:`lexalm.method`). Default: :class:`~lexalm.shift.ShiftAware`, which finds each
+            level's least violation and solves the shifted, feasible problem with bounded penalties;
+            ``method=lexalm.IALM()`` is the paper's Algorithm 1 with the blocks' penalty schedules.
         device: Where the multiplier tables live (default: the device of the
             optimizer's first parameter).
         multipliers: Optional initial multipliers per block name, in the
@@ -81,8 +87,8 @@ class HierarchicalALM(WrappedOptimizer):
         >>> import torch
         >>> from lexalm import HierarchicalALM, ConstraintBlock, cones
         >>> x = torch.zeros(2, requires_grad=True)
-        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.02), [
-        ...     ConstraintBlock("sum", cones.Zero(), shape=(1,), reduction="sum")])
+        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.002), [  # SGD is stable while lr * 2 * 150 < 2:
+        ...     ConstraintBlock("sum", cones.Zero(), shape=(1,), reduction="sum")])  # the default top penalty 150
         >>> for _ in range(3):
         ...     for _ in range(100):
         ...         alm.zero_grad()
@@ -110,7 +116,7 @@ class HierarchicalALM(WrappedOptimizer):
             raise TypeError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
         if isinstance(optimizer, HierarchicalALM):
             raise TypeError("optimizer is already a HierarchicalALM; wrap the base optimizer once")
-        method = IALM() if method is None else method
+        method = ShiftAware() if method is None else method
         problem = Problem(blocks, check_weights=flag(check_schedules, "check_schedules") and method.schedules)
         self.feasibility_tol = positive_finite(feasibility_tol, "feasibility_tol")
         self.check_values = flag(check_values, "check_values")

@@ -119,10 +119,10 @@ class Batch:
         constraint active on the last two only:
 
         >>> import torch
-        >>> from lexalm import Batch, ConstraintBlock, HierarchicalALM, cones
+        >>> from lexalm import IALM, Batch, ConstraintBlock, HierarchicalALM, cones
         >>> xs = [torch.zeros(1, requires_grad=True) for _ in range(3)]
         >>> batch = Batch([HierarchicalALM(torch.optim.SGD([x], lr=0.05), [
-        ...     ConstraintBlock("cap", cones.Nonpositive(), shape=(1,), penalty=10.0)]) for x in xs])
+        ...     ConstraintBlock("cap", cones.Nonpositive(), shape=(1,), penalty=10.0)], method=IALM()) for x in xs])
         >>> t = torch.tensor([[0.0], [2.0], [3.0]])
         >>> for _ in range(20):
         ...     for _ in range(100):

@@ -51,13 +51,13 @@ class ScheduleWarning(UserWarning):
 
     Example:
         >>> import warnings, torch
-        >>> from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
+        >>> from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
         >>> x = torch.zeros(1, requires_grad=True)
         >>> with warnings.catch_warnings(record=True) as caught:
         ...     warnings.simplefilter("always")
         ...     _ = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ...         ConstraintBlock("a", cones.Zero(), priority=0, penalty=15.0),
-        ...         ConstraintBlock("b", cones.Zero(), priority=1, penalty=15.0)])
+        ...         ConstraintBlock("b", cones.Zero(), priority=1, penalty=15.0)], method=IALM())
         >>> [w.category is ScheduleWarning for w in caught]
         [True]"""
 

@@ -13,7 +13,7 @@ same iterates.
 and switches, for good, to the *exact* one at the first outer update whose inner solve ended
 stationary (gradient norm at most 1e-6) on float64 parameters:
 
-- *Exact inner solves*: :class:`~lexalm.staged.Stages` (the objective off during the stages,
+- *Exact inner solves*: :class:`~lexalm.stages.Stages` (the objective off during the stages,
   so every frozen shift is exact; the ALM on each feasible stage problem converges linearly),
   with penalty :math:`10^3 u`, distance weight :math:`u`, evidence tolerance
   :math:`10^{-6}\,\text{tol}`, and the shifted problem's penalty raised where it is slow
@@ -43,7 +43,7 @@ penalties: its multipliers converge instead of diverging. The report reads a fro
 its frozen shift (infeasible when the shift exceeds the tolerance by more than its uncertainty,
 feasible when within it below), a level not yet frozen "not settled".
 
-What is proved: in the exact regime, what :class:`~lexalm.staged.Stages` has (each stage a feasible
+What is proved: in the exact regime, what :class:`~lexalm.stages.Stages` has (each stage a feasible
 convex problem, the last one the lexicographic answer when the shifts are exact). What is a
 heuristic: when to switch regimes, the witness, the calm window and the hold, the 4% margin
 (it leaves the frozen level up to 4% more violation than its least, and the shifted problem
@@ -82,7 +82,7 @@ class ShiftState:
 
     Attributes:
         stages: The stages (the open level, the ends, the evidence and calm window, the calm spreads, and in the
-            exact regime the pin and the penalty raise), as :class:`~lexalm.staged.Stages` keeps them.
+            exact regime the pin and the penalty raise), as :class:`~lexalm.stages.Stages` keeps them.
         exact: Whether the run has switched to the exact regime.
         phase: The open level's phase in the inexact regime: ``"grow"`` (its multipliers updated) or ``"hold"``.
         elastic: The levels frozen in the inexact regime (their constraints :class:`~lexalm.cones.Enlarged`).
@@ -108,7 +108,7 @@ class ShiftAware:
     Args:
         frozen_penalty, open_penalty: The inexact regime's penalties of a frozen (and the top) level and of an open
             level below others, in units of :math:`u = (10^{-3}/\text{tol})^2`.
-        exact_penalty: The exact regime's penalty (:class:`~lexalm.staged.Stages`' ``penalty``), in units of
+        exact_penalty: The exact regime's penalty (:class:`~lexalm.stages.Stages`' ``penalty``), in units of
             :math:`u`.
         window, rtol: The calm window: the shift estimate's norm within ``rtol`` of its mean (and within tol) over
             ``window`` updates; the hold asks as much of ``hold`` held updates.

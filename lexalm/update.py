@@ -81,10 +81,10 @@ class OuterUpdate:
 
     Example:
         >>> import torch
-        >>> from lexalm import ConstraintBlock, HierarchicalALM, cones
+        >>> from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
         >>> x = torch.zeros(1, requires_grad=True)
         >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
-        ...     ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")])
+        ...     ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")], method=IALM())
         >>> with alm.outer_update() as update:
         ...     update.add({"r": (torch.tensor([1.0, 2.0]), torch.tensor([0, 1]))})
         ...     update.add({"r": (torch.tensor([3.0, -1.0]), torch.tensor([2, 3]))})

@@ -9,7 +9,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 
 N, D, OUTER, INNER = 40, 3, 4, 25
 
@@ -21,15 +21,21 @@ def data():
     return x, y
 
 
-def train(rows: torch.Tensor, ddp: bool, cap_shape: int = N, outer: int = OUTER, inner: int = INNER) -> dict:
-    """Train on ``rows`` of the data; returns parameters, multipliers and the last report's figures."""
+def train(
+    rows: torch.Tensor, ddp: bool, cap_shape: int = N, outer: int = OUTER, inner: int = INNER, default: bool = False
+) -> dict:
+    """Train on ``rows`` of the data (the paper's method with constant penalties, or with ``default`` lexalm's
+    default method and no penalty given); returns parameters, multipliers and the last report's figures."""
     torch.manual_seed(0)
     model = nn.Linear(D, 1).double()
     net = nn.parallel.DistributedDataParallel(model) if ddp else model
-    alm = HierarchicalALM(torch.optim.SGD(net.parameters(), lr=0.05), [
-        ConstraintBlock("mean_pred", cones.Nonpositive(), priority=0, penalty=2.0, shape=(1,), dtype=torch.float64),
-        ConstraintBlock("cap", cones.Nonpositive(), priority=1, penalty=1.0, shape=(cap_shape,), dtype=torch.float64),
-    ], check_schedules=False)  # fmt: skip
+    penalties = (None, None) if default else (2.0, 1.0)
+    alm = HierarchicalALM(torch.optim.SGD(net.parameters(), lr=0.05 if not default else 0.002), [
+        ConstraintBlock("mean_pred", cones.Nonpositive(), priority=0, penalty=penalties[0], shape=(1,),
+                        dtype=torch.float64),
+        ConstraintBlock("cap", cones.Nonpositive(), priority=1, penalty=penalties[1], shape=(cap_shape,),
+                        dtype=torch.float64),
+    ], check_schedules=False, **({} if default else {"method": IALM()}))  # fmt: skip
     x, y = data()
     x, y = x[rows], y[rows]
 
@@ -58,12 +64,22 @@ def train(rows: torch.Tensor, ddp: bool, cap_shape: int = N, outer: int = OUTER,
     }
 
 
-def worker(rank: int, world: int, port: int, out: str, mismatch: bool, outer: int = OUTER, inner: int = INNER) -> None:
+def worker(
+    rank: int,
+    world: int,
+    port: int,
+    out: str,
+    mismatch: bool,
+    outer: int = OUTER,
+    inner: int = INNER,
+    default: bool = False,
+) -> None:
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world,
                             timeout=datetime.timedelta(seconds=60))  # fmt: skip
     try:
         rows = torch.arange(rank, N, world)  # equal shards
-        result = train(rows, ddp=True, cap_shape=N + (rank if mismatch else 0), outer=outer, inner=inner)
+        result = train(rows, ddp=True, cap_shape=N + (rank if mismatch else 0), outer=outer, inner=inner,
+                       default=default)  # fmt: skip
     except Exception as err:
         result = {"error": f"{type(err).__name__}: {err}", "trace": traceback.format_exc()}
     torch.save(result, f"{out}/rank{rank}.pt")

@@ -102,7 +102,8 @@ PROBLEMS = {p.__name__.replace("_", "-"): p for p in (quickstart, mono_cap_eq, e
 
 
 def train(problem: Problem, seed: int = 0, anneal: bool = False, outer: int = 30, inner: int = 200, **alm_kw):
-    """The training loop with lexalm's defaults; returns the ALM and its report after every outer iteration."""
+    """The training loop with lexalm's defaults (``alm_kw``: other settings, e.g. ``method=lexalm.IALM()``); returns
+    the ALM, its report after every outer iteration and the final objective mean (f - y)^2 over every point."""
     torch.manual_seed(seed)
     model = torch.nn.Sequential(torch.nn.Linear(1, 64), torch.nn.Tanh(), torch.nn.Linear(64, 1))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
@@ -130,12 +131,15 @@ def train(problem: Problem, seed: int = 0, anneal: bool = False, outer: int = 30
         with torch.no_grad():
             alm.update_multipliers(problem.residuals(model(problem.x).squeeze(1)))
         reports.append(alm.report())
-    return alm, reports
+    with torch.no_grad():
+        final = float((model(problem.x).squeeze(1) - y).square().mean())
+    return alm, reports, final
 
 
-def outcome(problem: Problem, reports: list) -> dict:
+def outcome(problem: Problem, reports: list, objective: float | None = None) -> dict:
     """The targets' figures: the largest violation of the levels above the lowest infeasible one, the lowest
-    infeasible level's shift against the exact one, the final statuses, and the status changes after i = 10."""
+    infeasible level's shift against the exact one, the final statuses, the status changes after i = 10, and
+    (given the final ``objective``) its error against the exact lexicographic objective (:func:`exact`)."""
     last = reports[-1]
     k = problem.lowest_infeasible
     truth = ["feasible" if f else "infeasible" for f in problem.feasible]
@@ -147,7 +151,36 @@ def outcome(problem: Problem, reports: list) -> dict:
         "statuses": statuses[-1],
         "verdict": _verdict(statuses[-1], truth),
         "changes_after_10": changes,
+        "objective_error": math.nan if objective is None else objective / exact(problem)[0] - 1,
     }
+
+
+def exact(problem: Problem) -> tuple[float, list[float]]:
+    """The exact lexicographic answer in function space (the predictions at the points free), by cvxpy level by
+    level (:func:`exact.lexicographic`): the objective mean (f - y)^2 at the answer and each level's least violation.
+    Every residual is affine in f: its rows and offsets are read off its Jacobian at f = 0."""
+    import numpy as np
+    from exact import QPLevel, lexicographic
+
+    y = torch.sin(2 * problem.x).squeeze(1).double()
+    zero = torch.zeros_like(y)
+    jac = torch.func.jacrev(lambda f: problem.residuals(f))(zero)
+    offsets = problem.residuals(zero)
+    levels = []
+    n = y.numel()
+    for lv in problem.levels:
+        A, b, G, h = [np.zeros((0, n))], [np.zeros(0)], [np.zeros((0, n))], [np.zeros(0)]
+        for name, cone, _ in lv:
+            M, r0 = jac[name].numpy(), offsets[name].numpy()  # residual M f + r0
+            if isinstance(cone, cones.Zero):
+                A.append(M), b.append(-r0)
+            elif isinstance(cone, cones.Nonpositive):
+                G.append(M), h.append(-r0)
+            else:  # Nonnegative
+                G.append(-M), h.append(r0)
+        levels.append(QPLevel(*(np.concatenate(v) for v in (A, b, G, h))))
+    f, violations = lexicographic(y.numpy(), levels)
+    return float(np.mean((f - y.numpy()) ** 2)), violations
 
 
 def _verdict(statuses: list[str], truth: list[str]) -> str:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 from lexalm.cones import ConvexSet
 
 Fn = Callable[[Tensor], Tensor]
@@ -179,7 +179,7 @@ def make_alm(
         )
         for k, b in enumerate(case.blocks)
     ]
-    return HierarchicalALM(opt, blocks, check_schedules=False)
+    return HierarchicalALM(opt, blocks, check_schedules=False, method=IALM())
 
 
 def residuals(case: Case, x: Tensor) -> dict[str, Tensor]:
@@ -330,13 +330,35 @@ def run_staged(case: Case, outer: int, **kwargs) -> tuple[HierarchicalALM, list[
     """:class:`lexalm.StagedALM` with exact (Newton) inner solves, float64; x after each outer iteration."""
     from lexalm import StagedALM
 
+    return run_exact(case, outer, StagedALM, **kwargs)
+
+
+def run_exact(
+    case: Case, outer: int, alm_class: type = HierarchicalALM, reports: list | None = None, **kwargs
+) -> tuple[HierarchicalALM, list[Tensor]]:
+    """``alm_class`` (lexalm's defaults: a bare HierarchicalALM) with exact (Newton) inner solves, float64, the sum
+    form, no penalty given; x after each outer iteration (and, into ``reports``, the report after each)."""
     x = torch.tensor(case.c, dtype=torch.float64).requires_grad_(True)
     blocks = [
         ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=torch.float64)
         for k, b in enumerate(case.blocks)
     ]
-    alm = StagedALM(torch.optim.SGD([x], lr=0.0), blocks, **kwargs)
-    return alm, iterate(alm, case, x, outer, newton_solve)
+    alm = alm_class(torch.optim.SGD([x], lr=0.0), blocks, **kwargs)
+
+    xs = []
+    for _ in range(outer):
+        newton_solve(alm, case, x)
+        alm.update_multipliers(residuals(case, x.detach()))
+        xs.append(x.detach().clone())
+        if reports is not None:
+            reports.append(alm.report())
+    return alm, xs
+
+
+def scaled(case: Case, s: float) -> Case:
+    """The case with every residual times ``s`` (the same sets for cones; the same answer)."""
+    blocks = [Block(b.level, b.cone, (lambda fn: lambda x: s * fn(x))(b.fn), b.shape) for b in case.blocks]
+    return Case(f"{case.name}x{s:g}", case.c, blocks, case.answer, [s * r for r in case.residuals], case.flat)
 
 
 def errors(case: Case, xs: Sequence[Tensor]) -> list[float]:
@@ -366,7 +388,7 @@ def interval_run(T: float, outer: int, schedules=None, c: float | None = None, d
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("high", cones.Nonpositive(), priority=0, shape=(1,), reduction="sum", dtype=dtype, penalty=pen[0]),
         ConstraintBlock("low", cones.Nonnegative(), priority=1, shape=(1,), reduction="sum", dtype=dtype, penalty=pen[1]),
-    ], check_schedules=False)  # fmt: skip
+    ], check_schedules=False, method=IALM())  # fmt: skip
     reports = []
     for _ in range(outer):
         g0, g1 = alm.penalty("high"), alm.penalty("low")
@@ -391,7 +413,7 @@ def exact_1d(levels, objective, outer: int = 30) -> list[list[str]]:
               for k, (cone, _) in enumerate(levels)]  # fmt: skip
     opt = torch.optim.LBFGS([x], lr=1, max_iter=200, tolerance_grad=1e-12, tolerance_change=1e-14, history_size=20,
                             line_search_fn="strong_wolfe")  # fmt: skip
-    alm = HierarchicalALM(opt, blocks)
+    alm = HierarchicalALM(opt, blocks, method=IALM())
 
     def res():
         return {f"l{k}": x - offset for k, (_, offset) in enumerate(levels)}

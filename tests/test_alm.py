@@ -10,7 +10,7 @@ import warnings
 import pytest
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
 
 
 def snapshot(alm: HierarchicalALM):
@@ -71,7 +71,7 @@ def train(alm, model, X, y, outer, inner, batches=None):
 def test_is_an_optimizer_and_works_with_lr_schedulers():
     X, y, model = regression()
     opt = torch.optim.SGD(model.parameters(), lr=0.1)
-    alm = HierarchicalALM(opt, blocks(40))
+    alm = HierarchicalALM(opt, blocks(40), method=IALM())
     assert isinstance(alm, torch.optim.Optimizer)
     assert alm.param_groups is opt.param_groups and alm.state is opt.state
     sched = torch.optim.lr_scheduler.StepLR(alm, step_size=1, gamma=0.5)
@@ -82,16 +82,16 @@ def test_is_an_optimizer_and_works_with_lr_schedulers():
     alm.add_param_group({"params": [extra]})
     assert len(opt.param_groups) == 2
     with pytest.raises(TypeError, match=r"torch\.optim\.Optimizer"):
-        HierarchicalALM(model, blocks(40))
+        HierarchicalALM(model, blocks(40), method=IALM())
     with pytest.raises(TypeError, match="already"):
-        HierarchicalALM(alm, blocks(40))
+        HierarchicalALM(alm, blocks(40), method=IALM())
 
 
 def test_lbfgs_closure_returns_the_lagrangian():
     x = torch.tensor([3.0], dtype=torch.float64, requires_grad=True)
     opt = torch.optim.LBFGS([x], line_search_fn="strong_wolfe", max_iter=100)
     alm = HierarchicalALM(
-        opt, [ConstraintBlock("c", cones.Nonpositive(), shape=(1,), penalty=10.0, dtype=torch.float64)]
+        opt, [ConstraintBlock("c", cones.Nonpositive(), shape=(1,), penalty=10.0, dtype=torch.float64)], method=IALM()
     )
 
     def closure():
@@ -111,6 +111,7 @@ def test_update_matches_algorithm_one_by_hand():
     alm = HierarchicalALM(
         torch.optim.SGD([x], lr=0.1),
         [ConstraintBlock("a", cones.Nonpositive(), shape=(2,), penalty=lambda i: 2.0 / (i + 1), reduction="sum")],
+        method=IALM(),
     )
     alm.update_multipliers({"a": torch.tensor([1.0, -3.0])})
     # z = c - 0 = (1, -3); lam = -2 * max(z, 0) = (-2, 0)
@@ -128,8 +129,8 @@ def test_update_matches_algorithm_one_by_hand():
 def test_indexed_rows_equal_dense():
     X, y, model = regression()
     model2 = copy.deepcopy(model)
-    alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40))
-    alm2 = HierarchicalALM(torch.optim.SGD(model2.parameters(), lr=0.05), blocks(40))
+    alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40), method=IALM())
+    alm2 = HierarchicalALM(torch.optim.SGD(model2.parameters(), lr=0.05), blocks(40), method=IALM())
     perm = torch.randperm(40, generator=torch.Generator().manual_seed(1))
     for _ in range(3):
         for _ in range(20):
@@ -150,9 +151,9 @@ def test_indexed_rows_equal_dense():
 
 def test_chunked_update_equals_one_full_update():
     X, y, model = regression()
-    alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40))
+    alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40), method=IALM())
     train(alm, model, X, y, outer=2, inner=10)
-    other = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40))
+    other = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40), method=IALM())
     other.load_state_dict(alm.state_dict())
     with torch.no_grad():
         alm.update_multipliers(res(model, X))
@@ -176,6 +177,7 @@ def test_rows_not_given_keep_their_multipliers_and_empty_index():
     alm = HierarchicalALM(
         torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
         [ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")],
+        method=IALM(),
     )
     alm.update_multipliers({"r": torch.tensor([1.0, 1.0, 1.0, 1.0])})
     alm.update_multipliers({"r": (torch.tensor([3.0]), torch.tensor([2]))})
@@ -196,6 +198,7 @@ def test_mean_equals_sum_with_penalty_over_n():
     a1 = HierarchicalALM(
         torch.optim.SGD(m1.parameters(), lr=0.05),
         [ConstraintBlock("out", cones.Nonpositive(), shape=(n,), penalty=gamma, dtype=torch.float64)],
+        method=IALM(),
     )
     a2 = HierarchicalALM(
         torch.optim.SGD(m2.parameters(), lr=0.05),
@@ -204,6 +207,7 @@ def test_mean_equals_sum_with_penalty_over_n():
                 "out", cones.Nonpositive(), shape=(n,), penalty=gamma / n, reduction="sum", dtype=torch.float64
             )
         ],
+        method=IALM(),
     )
     for _ in range(4):
         for _ in range(25):
@@ -222,7 +226,7 @@ def test_mean_equals_sum_with_penalty_over_n():
 
 def test_dtypes_low_precision_residuals_are_upcast():
     x = torch.zeros(3, requires_grad=True)
-    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(3,))])
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(3,))], method=IALM())
     r = (x + 1).to(torch.bfloat16)
     term = alm.lagrangian(torch.tensor(0.0), {"a": r})
     assert term.dtype == torch.float32
@@ -242,6 +246,7 @@ def test_shape_taken_from_first_full_residual_and_single_cone_block():
             ConstraintBlock("soc", cones.SecondOrder(), penalty=1.0, reduction="sum"),
             ConstraintBlock("s", cones.Nonpositive(), penalty=1.0, reduction="sum"),
         ],
+        method=IALM(),
     )
     alm.update_multipliers({"soc": torch.tensor([0.0, 3.0, 4.0]), "s": torch.tensor(2.0)})
     assert alm.multipliers("soc").shape == (3,) and alm.multipliers("s").shape == ()
@@ -251,9 +256,9 @@ def test_shape_taken_from_first_full_residual_and_single_cone_block():
     with pytest.raises(ValueError, match="shape"):
         alm.update_multipliers({"soc": torch.zeros(4), "s": torch.tensor(0.0)})
     with pytest.raises(ValueError, match="trailing dim"):  # the cone does not fit the first residual
-        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.SecondOrder())]).lagrangian(
-            torch.tensor(0.0), {"c": torch.zeros(5, 1)}
-        )
+        HierarchicalALM(
+            torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.SecondOrder())], method=IALM()
+        ).lagrangian(torch.tensor(0.0), {"c": torch.zeros(5, 1)})
     with pytest.raises(ValueError, match="no row dim"):
         alm.lagrangian(torch.tensor(0.0), {"soc": (torch.zeros(1, 3), torch.tensor([0])), "s": torch.tensor(0.0)})
 
@@ -261,12 +266,14 @@ def test_shape_taken_from_first_full_residual_and_single_cone_block():
 def test_initial_multipliers_and_their_sign():
     x = torch.zeros(1, requires_grad=True)
     blk = [ConstraintBlock("a", cones.Nonpositive(), shape=(2,), penalty=1.0, reduction="sum")]
-    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blk, multipliers={"a": torch.tensor([-1.0, 0.0])})
+    alm = HierarchicalALM(
+        torch.optim.SGD([x], lr=0.1), blk, multipliers={"a": torch.tensor([-1.0, 0.0])}, method=IALM()
+    )
     assert torch.equal(alm.multipliers("a"), torch.tensor([-1.0, 0.0]))
     with pytest.raises(ValueError, match="-K°"):
-        HierarchicalALM(torch.optim.SGD([x], lr=0.1), blk, multipliers={"a": torch.tensor([1.0, 0.0])})
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), blk, multipliers={"a": torch.tensor([1.0, 0.0])}, method=IALM())
     with pytest.raises(ValueError, match="shape"):
-        HierarchicalALM(torch.optim.SGD([x], lr=0.1), blk, multipliers={"a": torch.zeros(3)})
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), blk, multipliers={"a": torch.zeros(3)}, method=IALM())
 
 
 # ---------------------------------------------------------------- checkpoints
@@ -282,6 +289,7 @@ def make_mlp_run(seed=0):
             ConstraintBlock("out", cones.Nonpositive(), priority=0, shape=(64,)),
             ConstraintBlock("acc", cones.Box(-0.3, 0.3), priority=1, shape=(64,)),
         ],
+        method=IALM(),
     )
     return X, y, model, alm
 
@@ -349,7 +357,7 @@ def test_bad_state_dicts_change_nothing():
 @pytest.fixture
 def primed():
     X, y, model = regression()
-    alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40))
+    alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), blocks(40), method=IALM())
     train(alm, model, X, y, outer=2, inner=5)
     return alm, model, X
 
@@ -415,6 +423,7 @@ def test_bad_schedule_value_raises_before_anything_is_written():
         torch.optim.SGD([x], lr=0.1),
         [ConstraintBlock("a", cones.Zero(), shape=(1,), penalty=lambda i: 1.0 if i < 2 else -1.0)],
         check_schedules=False,
+        method=IALM(),
     )
     alm.update_multipliers({"a": torch.ones(1)})
     before = snapshot(alm)
@@ -426,6 +435,7 @@ def test_bad_schedule_value_raises_before_anything_is_written():
             torch.optim.SGD([x], lr=0.1),
             [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 0.0)],
             check_schedules=False,
+            method=IALM(),
         )
 
 
@@ -465,7 +475,7 @@ def test_bad_declarations():
         ConstraintBlock("", cones.Zero())
     x = torch.zeros(1, requires_grad=True)
     with pytest.raises(ValueError, match="unique"):
-        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero())] * 2)
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero())] * 2, method=IALM())
 
 
 def test_schedule_warnings():
@@ -477,10 +487,13 @@ def test_schedule_warnings():
                 ConstraintBlock("a", cones.Zero(), priority=0, penalty=15.0),
                 ConstraintBlock("b", cones.Zero(), priority=1, penalty=15.0),
             ],
+            method=IALM(),
         )
     with pytest.warns(ScheduleWarning, match="bounded"):
         HierarchicalALM(
-            torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 10 / (i + 1) ** 2)]
+            torch.optim.SGD([x], lr=0.1),
+            [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 10 / (i + 1) ** 2)],
+            method=IALM(),
         )
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -491,6 +504,7 @@ def test_schedule_warnings():
                 ConstraintBlock("b", cones.Zero(), priority=3),
                 ConstraintBlock("c", cones.Zero(), priority=7),
             ],
+            method=IALM(),
         )
 
 
@@ -504,6 +518,7 @@ def test_default_penalties_per_level():
             ConstraintBlock("c", cones.Zero(), priority=5),
             ConstraintBlock("d", cones.Zero(), priority=9),
         ],
+        method=IALM(),
     )
     assert alm.levels == [["b"], ["a", "c"], ["d"]]
     assert [alm.level_of(n) for n in "abcd"] == [1, 0, 1, 2]
@@ -550,6 +565,7 @@ def long_run_problem(outer: int):
             ConstraintBlock("low", cones.Nonnegative(), priority=1, shape=(1,), reduction="sum"),
         ],
         check_schedules=False,
+        method=IALM(),
     )
     for _ in range(outer):
         g0, g1 = alm.penalty("high"), alm.penalty("low")

@@ -13,7 +13,7 @@ import pytest
 import torch
 from problems import Block, Case, errors, ik_case, newton_solve, reached, run_staged
 
-from lexalm import Batch, BatchReport, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
+from lexalm import IALM, Batch, BatchReport, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
 
 F64 = torch.float64
 
@@ -93,7 +93,7 @@ def adam_problems(targets):
     xs = [torch.zeros(3, requires_grad=True) for _ in targets]
     alms = [HierarchicalALM(torch.optim.Adam([x], lr=1e-2), [
         ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,)),
-        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,))]) for x in xs]  # fmt: skip
+        ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,))], method=IALM()) for x in xs]  # fmt: skip
     return xs, alms
 
 
@@ -171,7 +171,7 @@ def undeclared(overflow=False):
     return HierarchicalALM(torch.optim.SGD([x], lr=0.01), [
         ConstraintBlock("a", cones.Nonpositive(), priority=0,
                         penalty=schedules.Geometric(1e38, 10.0) if overflow else None),
-        ConstraintBlock("b", cones.Nonpositive(), priority=1)], check_schedules=False)  # fmt: skip
+        ConstraintBlock("b", cones.Nonpositive(), priority=1)], check_schedules=False, method=IALM())  # fmt: skip
 
 
 def test_a_commit_refused_by_one_problem_writes_no_problem():
@@ -234,17 +234,18 @@ def test_construction_refuses_shared_state_and_mismatched_problems():
     with pytest.raises(ValueError, match="at least one"):
         Batch([])
     with pytest.raises(TypeError, match="problem 1: expected a HierarchicalALM"):
-        Batch([HierarchicalALM(opt, [block]), opt])
-    alm = HierarchicalALM(opt, [block])
+        Batch([HierarchicalALM(opt, [block], method=IALM()), opt])
+    alm = HierarchicalALM(opt, [block], method=IALM())
     with pytest.raises(ValueError, match=r"problems \[0, 1\] share one ALM"):
         Batch([alm, alm])
     with pytest.raises(ValueError, match=r"problems \[0, 1\] share one base optimizer"):
-        Batch([alm, HierarchicalALM(opt, [block])])
+        Batch([alm, HierarchicalALM(opt, [block], method=IALM())])
     with pytest.raises(ValueError, match="problems 0 and 1 share parameters"):
-        Batch([alm, HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block])])
+        Batch([alm, HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block], method=IALM())])
     other = HierarchicalALM(
         torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
         [ConstraintBlock("c", cones.Nonpositive(), shape=(1,)), ConstraintBlock("d", cones.Zero(), priority=1)],
+        method=IALM(),
     )
     with pytest.raises(ValueError, match=r"problem 1 has levels \[\['c'\], \['d'\]\]"):
         Batch([alm, other])
@@ -252,7 +253,8 @@ def test_construction_refuses_shared_state_and_mismatched_problems():
 
 def test_a_slice_is_a_batch_of_the_same_alms():
     alms = [HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
-                            [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))]) for _ in range(4)]  # fmt: skip
+                            [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))],
+                                method=IALM()) for _ in range(4)]  # fmt: skip
     batch = Batch(alms)
     part = batch[1:4:2]
     assert isinstance(part, Batch) and list(part) == [alms[1], alms[3]] and part[1] is alms[3]
@@ -290,7 +292,8 @@ def test_lbfgs_closures_get_their_problem():
         xs = [torch.zeros(3, dtype=F64, requires_grad=True) for _ in range(n)]
         return xs, [HierarchicalALM(torch.optim.LBFGS([x], max_iter=100, line_search_fn="strong_wolfe"), [
             ConstraintBlock("high", cones.Nonnegative(), priority=0, shape=(1,), dtype=F64),
-            ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=F64)]) for x in xs]  # fmt: skip
+            ConstraintBlock("low", cones.Nonpositive(), priority=1, shape=(2,), dtype=F64)],
+                method=IALM()) for x in xs]  # fmt: skip
 
     xs, alms = problems(2)
     batch = Batch(alms)
@@ -346,7 +349,7 @@ def test_a_chunked_batch_update_is_the_problems_chunked_updates_and_a_bad_chunk_
         return HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
             ConstraintBlock("rows", cones.Nonpositive(), priority=0, shape=(4,), reduction="sum", penalty=2.0),
             ConstraintBlock("eq", cones.Zero(), priority=1, shape=(1,), reduction="sum", penalty=1.0)],
-            check_schedules=False)  # fmt: skip
+            check_schedules=False, method=IALM())  # fmt: skip
 
     values = torch.tensor([[1.0, -2.0, 3.0, 0.5], [0.0, 4.0, -1.0, 2.0]])
     first, second = torch.tensor([0, 2]), torch.tensor([3, 1])
@@ -388,7 +391,9 @@ def test_warnings_keep_python_s_filters_and_show_once_records():
     stays shown once across updates (before: every update reset the record, and it came back each outer
     iteration), a filter by module hides StagedALM's, and a filter by the start of the message hides a batch's."""
     x = torch.zeros(3, requires_grad=True)
-    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))])
+    alm = HierarchicalALM(
+        torch.optim.SGD([x], lr=0.1), [ConstraintBlock("c", cones.Nonpositive(), shape=(1,))], method=IALM()
+    )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("default")
         for _ in range(5):
@@ -456,7 +461,7 @@ def test_a_residual_of_another_shape_given_during_an_update_writes_nothing():
     x = torch.zeros(4, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("q", cones.Zero(), priority=0, shape=(2,)),
-        ConstraintBlock("r", cones.Nonpositive(), priority=1)], check_schedules=False)  # fmt: skip
+        ConstraintBlock("r", cones.Nonpositive(), priority=1)], check_schedules=False, method=IALM())  # fmt: skip
     with (
         pytest.raises(
             ValueError, match=r"block 'r': this outer update's residual has shape \(3,\), the block's is \(4,\)"
@@ -475,7 +480,7 @@ def test_the_report_refuses_unknown_statuses_and_levels_and_names_a_mixed_batch(
     of names within a level."""
     xs = [torch.zeros(3, requires_grad=True) for _ in range(2)]
     two = [ConstraintBlock("a", cones.Nonpositive(), shape=(1,)), ConstraintBlock("b", cones.Zero(), shape=(1,))]
-    batch = Batch([HierarchicalALM(torch.optim.SGD([xs[0]], lr=0.1), two),
+    batch = Batch([HierarchicalALM(torch.optim.SGD([xs[0]], lr=0.1), two, method=IALM()),
                    StagedALM(torch.optim.SGD([xs[1]], lr=0.1), two[::-1])])  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # (StagedALM: no gradients)

@@ -131,10 +131,11 @@ def test_box_bounds_per_row_for_a_batch_of_problems():
         box.project(z[:2])
     with pytest.raises(ValueError, match="does not broadcast"):
         box.check_shape((4, 2))
-    from lexalm import ConstraintBlock, HierarchicalALM
+    from lexalm import IALM, ConstraintBlock, HierarchicalALM
 
     alm = HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
-                          [ConstraintBlock("b", box, shape=(3, 2), penalty=1.0, reduction="sum")])  # fmt: skip
+                          [ConstraintBlock("b", box, shape=(3, 2), penalty=1.0, reduction="sum")],
+                              method=IALM())  # fmt: skip
     alm.update_multipliers({"b": z})
     assert alm.multipliers("b").tolist() == [[-5.0, -5.0], [-4.0, -4.0], [-3.0, -3.0]]
     with pytest.raises(ValueError, match="row to row"):

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.optim.optimizer import register_optimizer_step_post_hook, register_optimizer_step_pre_hook
 
-from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, StagedALM, cones
 
 
 def _loop(alm_or_opt, x, steps=20, lagrangian=True):
@@ -79,7 +79,9 @@ def test_an_ema_hook_sees_the_same_weights_wrapped_and_bare_when_the_steps_agree
             opt = torch.optim.SGD([x], lr=0.05)
             target = opt
             if wrapped:
-                target = HierarchicalALM(opt, [ConstraintBlock("a", cones.Nonpositive(), shape=(1,), penalty=1.0)])
+                target = HierarchicalALM(
+                    opt, [ConstraintBlock("a", cones.Nonpositive(), shape=(1,), penalty=1.0)], method=IALM()
+                )
             for _ in range(20):
                 target.zero_grad()
                 loss = (x - 3).square().sum()
@@ -201,8 +203,8 @@ def test_a_state_dict_names_its_base_optimizer_and_method():
     mismatch, naming the classes; one of another method likewise; older state dicts, which record neither, load."""
     x = torch.zeros(2, requires_grad=True)
     blocks = [ConstraintBlock("c", cones.Zero(), shape=(1,))]
-    adam = HierarchicalALM(torch.optim.Adam([x]), blocks)
-    sgd = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks)
+    adam = HierarchicalALM(torch.optim.Adam([x]), blocks, method=IALM())
+    sgd = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, method=IALM())
     saved = adam.state_dict()
     assert (saved["algorithm"], saved["optimizer_class"]) == ("IALM", "Adam")
     with pytest.raises(ValueError, match="its base optimizer is 'Adam', this one's 'SGD'"):
@@ -210,7 +212,7 @@ def test_a_state_dict_names_its_base_optimizer_and_method():
     with pytest.raises(ValueError, match="its method is 'Stages', this one's 'IALM'"):
         adam.load_state_dict({**saved, "algorithm": "Stages"})
     older = {k: v for k, v in saved.items() if k not in ("algorithm", "optimizer_class")}
-    HierarchicalALM(torch.optim.Adam([x]), blocks).load_state_dict(older)
+    HierarchicalALM(torch.optim.Adam([x]), blocks, method=IALM()).load_state_dict(older)
 
 
 def test_default_penalties_that_leave_the_dtype_within_the_horizon_are_said_at_construction():
@@ -230,7 +232,7 @@ def test_default_penalties_that_leave_the_dtype_within_the_horizon_are_said_at_c
                   for k in range(levels)]  # fmt: skip
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, check_schedules=False)
+            HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, check_schedules=False, method=IALM())
         messages = [str(w.message) for w in caught if w.category is ScheduleWarning]
         assert bool(messages) == said, messages
         if said:
@@ -244,7 +246,7 @@ def test_a_non_finite_residual_at_an_update_says_where_the_run_is_and_what_to_tr
     x = torch.tensor([3.0], requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.3), [
         ConstraintBlock("hi", cones.Nonpositive(), priority=0, shape=(1,)),
-        ConstraintBlock("lo", cones.Nonnegative(), priority=1, shape=(1,))])  # fmt: skip
+        ConstraintBlock("lo", cones.Nonnegative(), priority=1, shape=(1,))], method=IALM())  # fmt: skip
     with pytest.raises(ValueError) as caught:
         for _ in range(30):
             for _ in range(50):

@@ -148,4 +148,4 @@ def test_a_method_with_its_own_state_plugs_in_and_round_trips():
     other.load_state_dict(alm.state_dict())
     assert other._state == Counted(3) and torch.equal(other.multipliers("low"), alm.multipliers("low"))
     with pytest.raises(ValueError, match="no complete 'counting' entry"):
-        _case7(method=CountingIALM())[1].load_state_dict(_case7()[1].state_dict())
+        _case7(method=CountingIALM())[1].load_state_dict(_case7(method=IALM())[1].state_dict())

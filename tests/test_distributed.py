@@ -7,7 +7,7 @@ import socket
 import pytest
 import torch
 import torch.multiprocessing as mp
-from dist_worker import N, train, worker
+from dist_worker import INNER, OUTER, N, train, worker
 
 pytestmark = pytest.mark.skipif(not torch.distributed.is_available(), reason="no torch.distributed")
 
@@ -18,8 +18,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def spawn(tmp_path, mismatch=False):
-    mp.spawn(worker, args=(2, free_port(), str(tmp_path), mismatch), nprocs=2, join=True)
+def spawn(tmp_path, mismatch=False, default=False):
+    mp.spawn(worker, args=(2, free_port(), str(tmp_path), mismatch, OUTER, INNER, default), nprocs=2, join=True)
     return [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in range(2)]
 
 
@@ -39,13 +39,13 @@ def test_two_ranks_equal_one_process_over_the_union(tmp_path):
     assert torch.equal(ranks[0]["multipliers"]["cap"], ranks[1]["multipliers"]["cap"])
     from dist_worker import D
 
-    from lexalm import ConstraintBlock, HierarchicalALM, cones
+    from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 
     model = torch.nn.Linear(D, 1).double()  # one process, the same shapes as on the ranks
     alm = HierarchicalALM(torch.optim.SGD(model.parameters(), lr=0.05), [
         ConstraintBlock("mean_pred", cones.Nonpositive(), priority=0, penalty=2.0, shape=(1,), dtype=torch.float64),
         ConstraintBlock("cap", cones.Nonpositive(), priority=1, penalty=1.0, shape=(N,), dtype=torch.float64),
-    ], check_schedules=False)  # fmt: skip
+    ], check_schedules=False, method=IALM())  # fmt: skip
     alm.load_state_dict(ranks[0]["state"])
     assert torch.equal(alm.multipliers("cap"), ranks[0]["multipliers"]["cap"])
 
@@ -56,13 +56,28 @@ def test_mismatched_shapes_fail_on_every_rank_with_a_clear_error(tmp_path):
         assert "error" in r and "ranks disagree" in r["error"] and "cap" in r["error"], r
 
 
+def test_the_default_method_on_two_ranks_equals_one_process_over_the_union(tmp_path):
+    """lexalm's default (ShiftAware: its stages, shift tables and the gradients it observes) under DDP: both ranks
+    end where one process over the union does, figures, multipliers and shifts to 1e-10."""
+    ranks = spawn(tmp_path, default=True)
+    for r in ranks:
+        assert "error" not in r, r.get("trace")
+    ref = train(torch.arange(N), ddp=False, default=True)
+    for r in ranks:
+        assert torch.allclose(r["params"], ref["params"], atol=1e-10, rtol=0), (r["params"] - ref["params"]).abs().max()
+        for name, lam in ref["multipliers"].items():
+            assert torch.allclose(r["multipliers"][name], lam, atol=1e-10, rtol=0), name
+        assert r["report"] == pytest.approx(ref["report"], abs=1e-10)
+    assert any(v != 0 for k, v in ref["report"].items() if "multiplier_norm" in k)  # the test can fail
+
+
 def test_process_group_choice_and_stagedalm_refusal():
     """ "auto" without a group (or with one rank) syncs nothing; a bad value is an error; StagedALM refuses a group."""
     import datetime
 
     import torch.distributed as dist
 
-    from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones
+    from lexalm import IALM, ConstraintBlock, HierarchicalALM, StagedALM, cones
     from lexalm.distributed import sync_for
 
     assert sync_for(None) is None and sync_for("auto") is None  # no group initialized in this process
@@ -73,9 +88,9 @@ def test_process_group_choice_and_stagedalm_refusal():
     try:
         x = torch.zeros(1, requires_grad=True)
         blocks = [ConstraintBlock("a", cones.Zero(), shape=(1,))]
-        assert HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks)._sync is None  # "auto", one rank
+        assert HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, method=IALM())._sync is None  # "auto", one rank
         group = dist.new_group([0])
-        synced = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, process_group=group)
+        synced = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, process_group=group, method=IALM())
         synced.update_multipliers({"a": torch.tensor([2.0])})  # one rank: the same update as without a group
         assert synced.multipliers("a").tolist() == [-30.0]
         with pytest.raises(ValueError, match="StagedALM does not synchronize"):

@@ -7,7 +7,7 @@ import torch
 import torch._dynamo as dynamo
 from torch._dynamo.testing import CompileCounter
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones, schedules
 from lexalm import functional as F
 
 CONES = [cones.Zero(), cones.Nonpositive(), cones.Nonnegative(), cones.SecondOrder(), cones.Box(-1.0, 2.0)]
@@ -38,6 +38,7 @@ def _problem():
             ConstraintBlock("mean", cones.Zero(), priority=1, shape=(1,), penalty=schedules.Harmonic(5.0)),
         ],
         check_schedules=False,
+        method=IALM(),
     )  # fmt: skip  (their inversion for 3 iterations is not what is tested here)
 
     def loss(idx):
@@ -147,7 +148,8 @@ def test_autocast_bf16_keeps_multipliers_in_float32_and_matches_float32_training
         x = torch.randn(128, 3)
         y = x.sum(1)
         alm = HierarchicalALM(torch.optim.Adam(net.parameters(), lr=1e-2),
-                              [ConstraintBlock("cap", cones.Nonpositive(), shape=(128,), penalty=10.0)])  # fmt: skip
+                              [ConstraintBlock("cap", cones.Nonpositive(), shape=(128,), penalty=10.0)],
+                                  method=IALM())  # fmt: skip
         for _ in range(6):
             for _ in range(50):
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
@@ -177,7 +179,8 @@ def test_grad_scaler_steps_the_alm_like_an_unscaled_step():
         torch.manual_seed(0)
         net, x = torch.nn.Linear(3, 1), torch.randn(32, 3)
         alm = HierarchicalALM(torch.optim.SGD(net.parameters(), lr=0.1),
-                              [ConstraintBlock("cap", cones.Nonpositive(), shape=(32,), penalty=10.0)])  # fmt: skip
+                              [ConstraintBlock("cap", cones.Nonpositive(), shape=(32,), penalty=10.0)],
+                                  method=IALM())  # fmt: skip
         scaler = torch.amp.GradScaler("cpu", init_scale=2.0**10)
         for _ in range(5):
             pred = net(x).squeeze(-1)

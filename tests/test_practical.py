@@ -1,12 +1,14 @@
-"""lexalm's defaults at the quickstart's budget (30 outer x 200 Adam steps): what they reach, measured against the
-exact lexicographic answers of tests/practical.py. The whole table over seeds and loops is benchmarks/practical.py's
-(docs/source/theory.rst); here the two problems whose targets hold on every seed measured there."""
+"""The paper's IALM (``method=IALM()``, its default schedules) and lexalm's default at the quickstart's budget (30
+outer x 200 Adam steps): what they reach, measured against the exact lexicographic answers of tests/practical.py.
+The whole table over seeds and loops is benchmarks/practical.py's (docs/source/theory.rst)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 from practical import PROBLEMS, outcome, train
+
+from lexalm import IALM
 
 pytestmark = pytest.mark.convergence
 
@@ -29,7 +31,7 @@ def test_the_quickstart_keeps_its_cap_and_reports_the_floor_infeasible():
     problem = PROBLEMS["quickstart"]()
     verdicts = []
     for seed in (0, 1, 2):
-        _, reports = train(problem, seed=seed)
+        _, reports, _ = train(problem, seed=seed, method=IALM())
         o = outcome(problem, reports)
         assert o["above"] <= 1e-3, seed  # the cap (priority 0, satisfiable)
         assert abs(o["shift_error"]) <= 0.1, seed  # the floor's shift against sqrt(26) * 0.3
@@ -42,7 +44,7 @@ def test_the_quickstart_keeps_its_cap_and_reports_the_floor_infeasible():
 def test_a_one_row_level_under_a_201_row_level_does_not_outweigh_it():
     """The row counts of the issue's example (100 | 201 | 1): both levels above the 1-row equality hold."""
     problem = PROBLEMS["mono-cap-eq"]()
-    _, reports = train(problem, seed=0)
+    _, reports, _ = train(problem, seed=0, method=IALM())
     o = outcome(problem, reports)
     assert o["above"] <= 1e-3  # (the equality's shift is 11% off on this seed: the theory page's table)
     assert o["statuses"] == ["feasible", "feasible", "infeasible"]
@@ -53,6 +55,31 @@ def test_a_noisy_feasible_level_is_never_called_infeasible():
     never settles, while its violation is 0 at some updates; before the rule asked the violations' fit too, the
     cap read infeasible at updates 10-14. Now it reads not settled throughout, and the floor infeasible."""
     problem = PROBLEMS["minibatch"]()
-    _, reports = train(problem, seed=2)
+    _, reports, _ = train(problem, seed=2, method=IALM())
     assert "infeasible" not in [r.levels[0].status for r in reports]
     assert reports[-1].levels[1].status == "infeasible"
+
+
+def test_the_default_finds_the_floor_s_shift_and_its_multipliers_stop_growing():
+    """lexalm's default (ShiftAware) on the quickstart, three seeds: the floor's shift within 10% of sqrt(26) 0.3 and
+    read infeasible, no final status wrong, and once the floor's shift is frozen its multipliers stop growing (the
+    paper's IALM's grow every update: by 4-9% per 10 updates on these problems). What it does not reach here is in
+    benchmarks/practical.py's table (docs/source/theory.rst): the cap at 1e-3 on every seed, the objective within 2%."""
+    problem = PROBLEMS["quickstart"]()
+    for seed in (0, 1, 2):
+        alm, reports, _ = train(problem, seed=seed)
+        o = outcome(problem, reports)
+        assert abs(o["shift_error"]) <= 0.1, seed
+        assert o["verdict"] != "wrong" and o["statuses"][1] == "infeasible", (seed, o["statuses"])
+        frozen = [i for level, i, _ in alm._state.freezes if level == 1]
+        assert frozen and frozen[0] <= 20, (seed, alm._state.freezes)
+        assert not growing(reports, frozen[0]), seed
+    _, paper, _ = train(problem, seed=0, method=IALM())
+    assert growing(paper, 11)  # the paper's method, for contrast: its multipliers grow to the end
+
+
+def growing(reports: list, frozen: int) -> bool:
+    """Whether the multipliers' norm (both levels) over the last 5 updates is above 1.1 times its mean over updates
+    frozen + 4 to frozen + 8 (after a freeze the level's multipliers start again from 0 and settle)."""
+    norms = [sum(lv.multiplier_norm for lv in r.levels) for r in reports]
+    return sum(norms[-5:]) / 5 > 1.1 * sum(norms[frozen + 3 : frozen + 8]) / 5

@@ -14,7 +14,7 @@ import warnings
 import pytest
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, StagedALM, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, StagedALM, cones, schedules
 
 F64 = torch.float64
 
@@ -31,6 +31,7 @@ def two_level(dtype=F64, alm_class=HierarchicalALM, **kw):
     if alm_class is StagedALM:  # one stage per outer iteration, a penalty SGD at lr 0.02 can take
         blocks = [ConstraintBlock(b.name, b.cone, priority=b.priority, shape=b.shape, dtype=dtype) for b in blocks]
         kw = {"penalty": 10.0, "max_stage_iterations": 1, **kw}
+    kw = {"method": IALM(), **kw} if alm_class is HierarchicalALM else kw
     alm = alm_class(torch.optim.SGD([x], lr=0.02), blocks, **kw)
     return x, alm
 
@@ -160,7 +161,7 @@ def _variant(**changes):
         base[name][field] = value
     x = torch.zeros(2, dtype=F64, requires_grad=True)
     blocks = [ConstraintBlock(n, **{**kw, "dtype": F64}) for n, kw in base.items()]
-    return HierarchicalALM(torch.optim.SGD([x], lr=0.02), blocks, check_schedules=False)
+    return HierarchicalALM(torch.optim.SGD([x], lr=0.02), blocks, check_schedules=False, method=IALM())
 
 
 MISMATCHES = {
@@ -258,7 +259,7 @@ def test_half_precision_tables_are_refused(dtype):
 def test_a_penalty_that_overflows_the_table_is_an_error_before_anything_is_written():
     x = torch.zeros(1, requires_grad=True)
     block = ConstraintBlock("a", cones.Nonpositive(), shape=(1,), penalty=schedules.Geometric(1.0, 10.0))
-    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block], check_schedules=False)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block], check_schedules=False, method=IALM())
     for _ in range(38):
         alm.update_multipliers({"a": torch.zeros(1)})
     before = alm.multipliers("a"), alm.outer_iteration
@@ -267,13 +268,13 @@ def test_a_penalty_that_overflows_the_table_is_an_error_before_anything_is_writt
             alm.update_multipliers({"a": torch.ones(1)})
         assert alm.outer_iteration == before[1] == 38 and torch.equal(alm.multipliers("a"), before[0])
     with pytest.raises(ValueError, match=r"block 'b'.*float32"):
-        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("b", cones.Zero(), penalty=1e39)])
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("b", cones.Zero(), penalty=1e39)], method=IALM())
 
 
 def test_multipliers_that_overflow_are_an_error_before_anything_is_written():
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,),
-                          penalty=1e30, reduction="sum")])  # fmt: skip
+                          penalty=1e30, reduction="sum")], method=IALM())  # fmt: skip
     with pytest.raises(ValueError, match=r"block 'a'.*overflow.*float32"):
         alm.update_multipliers({"a": torch.tensor([1e10])})  # -1e30 * 1e10: beyond float32
     assert alm.outer_iteration == 0 and float(alm.multipliers("a")) == 0.0
@@ -283,7 +284,9 @@ def test_a_float64_residual_of_a_float32_block_is_not_overflowed():
     """1e39 is finite in float64 but not in float32: the Lagrangian is computed in float64 (finite, not NaN), and an
     update whose multipliers would overflow the float32 table says so instead of 'NaN or Inf'."""
     x = torch.tensor([1e39], dtype=F64, requires_grad=True)
-    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,))])
+    alm = HierarchicalALM(
+        torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,))], method=IALM()
+    )
     value = alm.lagrangian(torch.tensor(0.0), {"a": x})
     assert value.dtype == F64 and math.isfinite(float(value.detach()))
     value.backward()
@@ -301,7 +304,7 @@ def test_a_schedule_must_return_a_number_and_its_errors_name_the_block():
     x = torch.zeros(1, requires_grad=True)
     with pytest.raises(ValueError, match=r"block 'a'.*'15'.*i=0"):
         HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: "15")],
-                        check_schedules=False)  # fmt: skip
+                        check_schedules=False, method=IALM())  # fmt: skip
 
     def broken(i):
         if i >= 1:
@@ -309,7 +312,7 @@ def test_a_schedule_must_return_a_number_and_its_errors_name_the_block():
         return 1.0
 
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,),
-                          penalty=broken)], check_schedules=False)  # fmt: skip
+                          penalty=broken)], check_schedules=False, method=IALM())  # fmt: skip
     with pytest.raises(ValueError, match=r"block 'a'.*i=1.*KeyError.*no such table"):
         alm.update_multipliers({"a": torch.ones(1)})
     assert alm.outer_iteration == 0
@@ -318,7 +321,9 @@ def test_a_schedule_must_return_a_number_and_its_errors_name_the_block():
 # ---------------------------------------------------------------- found by a red team after the fixes above
 def test_a_copy_of_an_alm_with_a_scheduler_steps_its_own_parameters_and_pickles():
     x = torch.ones(2, requires_grad=True)
-    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(2,))])
+    alm = HierarchicalALM(
+        torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(2,))], method=IALM()
+    )
     torch.optim.lr_scheduler.StepLR(alm, 10)  # patches alm.step with a wrapper that refers to alm
     other = copy.deepcopy(alm)
     y = other.param_groups[0]["params"][0]
@@ -378,7 +383,8 @@ def test_a_chunk_that_overflows_stages_none_of_its_blocks():
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("a", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum"),
-        ConstraintBlock("b", cones.Nonpositive(), shape=(2,), penalty=1e30, reduction="sum")])  # fmt: skip
+        ConstraintBlock("b", cones.Nonpositive(), shape=(2,), penalty=1e30, reduction="sum")],
+            method=IALM())  # fmt: skip
     with alm.outer_update() as u:
         u.add({"a": (torch.tensor([1.0, 1.0]), torch.tensor([0, 1])), "b": (torch.tensor([0.0]), torch.tensor([0]))})
         with pytest.raises(ValueError, match="overflow"):
@@ -451,7 +457,9 @@ def test_a_custom_set_s_parameters_are_compared_whatever_their_type():
 
     def make(center):
         x = torch.zeros(2, requires_grad=True)
-        return HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("b", Ball(center, 1.0), shape=(2,))])
+        return HierarchicalALM(
+            torch.optim.SGD([x], lr=0.1), [ConstraintBlock("b", Ball(center, 1.0), shape=(2,))], method=IALM()
+        )
 
     a = make((0.0, 0.0))
     a.update_multipliers({"b": torch.tensor([3.0, 0.0])})
@@ -464,10 +472,12 @@ def test_integer_schedules_that_outgrow_floats_name_the_block():
     x = torch.zeros(1, requires_grad=True)
     with pytest.raises(ValueError, match=r"block 'a'.*i=1024"):
         alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,),
-                              penalty=lambda i: 2**i)], check_schedules=False)  # fmt: skip
+                              penalty=lambda i: 2**i)], check_schedules=False, method=IALM())  # fmt: skip
         alm._problem.penalties_at(1024)
     with pytest.warns(schedules.ScheduleWarning, match="'a'"):
-        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 2**i)])
+        HierarchicalALM(
+            torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 2**i)], method=IALM()
+        )
 
 
 def test_a_failed_move_changes_nothing():
@@ -508,7 +518,8 @@ def test_a_reload_reports_the_same_figures_as_before():
 
     def make():
         return HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
-                               [ConstraintBlock("a", cones.Nonpositive(), shape=(1,), penalty=1.0)])  # fmt: skip
+                               [ConstraintBlock("a", cones.Nonpositive(), shape=(1,), penalty=1.0)],
+                                   method=IALM())  # fmt: skip
 
     alm = make()
     alm.update_multipliers({"a": torch.tensor([0.99999999e-3], dtype=F64)})
@@ -535,7 +546,8 @@ def test_box_bounds_are_copied_and_objectives_must_be_scalars_and_shapes_tuples(
 
 def test_report_figures_do_not_overflow_float32():
     alm = HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
-                          [ConstraintBlock("a", cones.Nonpositive(), shape=(4,), penalty=1e-12)])  # fmt: skip
+                          [ConstraintBlock("a", cones.Nonpositive(), shape=(4,), penalty=1e-12)],
+                              method=IALM())  # fmt: skip
     alm.update_multipliers({"a": torch.full((4,), 2e19)})
     assert alm.report().block("a").violation_norm == pytest.approx(4e19, rel=1e-5)
 
@@ -549,7 +561,8 @@ def test_a_load_whose_warning_is_an_error_writes_nothing():
         x = torch.zeros(1, requires_grad=True)
         return x, HierarchicalALM(torch.optim.Adam([x], lr=0.1), [
             ConstraintBlock("cap", cones.Nonpositive(), priority=0, penalty=15.0),
-            ConstraintBlock("floor", cones.Nonnegative(), priority=1, penalty=schedules.Harmonic(5.0))])  # fmt: skip
+            ConstraintBlock("floor", cones.Nonnegative(), priority=1, penalty=schedules.Harmonic(5.0))],
+                method=IALM())  # fmt: skip
 
     def res(x):
         return {"cap": x.expand(201) - 1, "floor": x.reshape(1) - 2}
@@ -582,7 +595,7 @@ def test_a_chunk_s_index_buffer_refilled_for_the_next_chunk_moves_no_rows():
     buffer read as 'row 2 was already given')."""
     x = torch.zeros(1, requires_grad=True)
     make = [ConstraintBlock(n, cones.Nonpositive(), shape=(4,), reduction="sum", penalty=2.0) for n in "ab"]
-    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), make)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), make, method=IALM())
     r, idx = torch.tensor([1.0, 2.0, 3.0, 4.0]), torch.tensor([0, 1])
     with alm.outer_update() as u:
         u.add({"a": (r[idx], idx)})
@@ -602,7 +615,8 @@ def test_a_first_lagrangian_refused_by_a_schedule_warning_fixes_no_shape():
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("a", cones.Nonpositive(), penalty=100.0),
-        ConstraintBlock("b", cones.Nonpositive(), priority=1, penalty=schedules.Harmonic(5.0))])  # fmt: skip
+        ConstraintBlock("b", cones.Nonpositive(), priority=1, penalty=schedules.Harmonic(5.0))],
+            method=IALM())  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("error", ScheduleWarning)
         with pytest.raises(ScheduleWarning, match="levels 0 and 1"):
@@ -642,4 +656,6 @@ def test_staged_max_stage_iterations_of_another_type_is_named(bad):
 def test_a_flag_that_is_not_a_bool_is_named(name):
     x = torch.zeros(1, requires_grad=True)
     with pytest.raises(TypeError, match=f"{name} must be True or False, got str 'no'"):  # "no" read as True before
-        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive())], **{name: "no"})
+        HierarchicalALM(
+            torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive())], **{name: "no"}, method=IALM()
+        )

@@ -13,7 +13,7 @@ import pytest
 import torch
 from problems import CASES, exact_1d, inner_solve, interval_run, make_alm, residuals, soc_ball_case
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 from lexalm.status import Point, decide, keep, limit, stands
 
 pytestmark = pytest.mark.convergence
@@ -106,7 +106,7 @@ def test_unknown_before_any_update_and_for_a_level_given_no_rows():
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("a", cones.Nonpositive(), priority=0, shape=(3,)),
-        ConstraintBlock("b", cones.Nonpositive(), priority=1, shape=(3,))])  # fmt: skip
+        ConstraintBlock("b", cones.Nonpositive(), priority=1, shape=(3,))], method=IALM())  # fmt: skip
     assert [lv.status for lv in alm.report()] == ["unknown", "unknown"]
     assert "no multiplier update yet" in str(alm.report())
     empty = (torch.zeros(0), torch.zeros(0, dtype=torch.long))
@@ -156,7 +156,7 @@ def _fed(seq, alm=None):
     x = torch.zeros(1, requires_grad=True)
     alm = alm or HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("top", cones.Nonpositive(), priority=0, shape=(1,)),
-        ConstraintBlock("low", cones.Nonnegative(), priority=1, shape=(1,))])  # fmt: skip
+        ConstraintBlock("low", cones.Nonnegative(), priority=1, shape=(1,))], method=IALM())  # fmt: skip
     statuses = []
     for r in seq:
         alm.update_multipliers({"top": torch.tensor([r]), "low": torch.tensor([-1.0])})

@@ -7,12 +7,12 @@ import warnings
 import pytest
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, ScheduleWarning, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, cones, schedules
 
 
 def alm_of(*blocks):
     x = torch.zeros(1, requires_grad=True)
-    return HierarchicalALM(torch.optim.SGD([x], lr=0.1), list(blocks), check_schedules=False)
+    return HierarchicalALM(torch.optim.SGD([x], lr=0.1), list(blocks), check_schedules=False, method=IALM())
 
 
 def test_rows_by_index_estimate_the_full_term_under_every_reduction():
@@ -94,20 +94,20 @@ def test_given_penalties_that_invert_levels_get_a_warning_that_says_until_when()
     with pytest.warns(
         ScheduleWarning, match=r"levels 0 and 1.*'eq' \(1 row.*'cap' \(201 rows.*until outer iteration 67"
     ):
-        HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1), [cap, eq])
+        HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1), [cap, eq], method=IALM())
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the defaults, and 'sum', never warn
         alm_of(ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(201,)),
                ConstraintBlock("eq", cones.Zero(), priority=1, shape=(1,)))  # fmt: skip
         HierarchicalALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1), [
             ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(201,), reduction="sum"),
-            ConstraintBlock("eq", cones.Zero(), priority=1, shape=(1,), reduction="sum")])  # fmt: skip
+            ConstraintBlock("eq", cones.Zero(), priority=1, shape=(1,), reduction="sum")], method=IALM())  # fmt: skip
 
 
 def test_an_undeclared_shape_settles_the_factors_at_the_first_lagrangian():
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("cap", cones.Nonpositive(), priority=0),
-                          ConstraintBlock("eq", cones.Zero(), priority=1, shape=(1,))])  # fmt: skip
+                          ConstraintBlock("eq", cones.Zero(), priority=1, shape=(1,))], method=IALM())  # fmt: skip
     assert alm.penalty("eq") == 5.0  # the cap's rows are not known yet
     alm.lagrangian(torch.tensor(0.0), {"cap": torch.zeros(201), "eq": torch.zeros(1)})
     assert alm.penalty("eq") == pytest.approx(5.0 / 201)

@@ -14,7 +14,7 @@ of squares instead: minimize :math:`(s-1)_+^2 + 2\\,((1 - s/2)_+)^2` over
 import matplotlib.pyplot as plt
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones, schedules
 
 torch.set_num_threads(1)
 c = torch.tensor([2.0, 2.0], dtype=torch.float64)
@@ -31,7 +31,7 @@ def run(penalties, outer, flat=False):
                         dtype=torch.float64),
         ConstraintBlock("box", cones.Nonnegative(), priority=0 if flat else 1, penalty=penalties[-1], shape=(2,),
                         reduction="sum", dtype=torch.float64),
-    ], check_schedules=False)  # fmt: skip
+    ], check_schedules=False, method=IALM())  # fmt: skip
 
     def res(v):
         return {"plane": (v.sum() - 1).reshape(1), "box": v - 1}

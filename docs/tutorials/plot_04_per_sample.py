@@ -17,7 +17,7 @@ and the stored multipliers are :math:`N` times those of the normalized problem.
 import matplotlib.pyplot as plt
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
 
 torch.manual_seed(0)
 torch.set_num_threads(1)
@@ -28,7 +28,7 @@ model = torch.nn.Sequential(torch.nn.Linear(2, 64), torch.nn.Tanh(), torch.nn.Li
 # every prediction must stay below 2.5 (a per-sample constraint)
 alm = HierarchicalALM(torch.optim.Adam(model.parameters(), lr=3e-3),
                       [ConstraintBlock("cap", cones.Nonpositive(), shape=(N,), penalty=15.0)],
-                      feasibility_tol=0.2)  # fmt: skip
+                      feasibility_tol=0.2, method=IALM())  # fmt: skip
 
 # Each inner loop ends with small steps (a cosine restarted every inner loop, through
 # a stock torch LR scheduler: HierarchicalALM is a torch.optim.Optimizer): an inner

@@ -20,7 +20,7 @@ since it pushes back against the level below.
 import matplotlib.pyplot as plt
 import torch
 
-from lexalm import ConstraintBlock, HierarchicalALM, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones, schedules
 
 torch.set_num_threads(1)
 c = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
@@ -31,7 +31,7 @@ alm = HierarchicalALM(opt, [
                     dtype=torch.float64),
     ConstraintBlock("low", cones.Nonpositive(), priority=1, penalty=schedules.Harmonic(5), shape=(2,), reduction="sum",
                     dtype=torch.float64),
-])  # fmt: skip
+], method=IALM())  # fmt: skip
 # With the paper's schedule the feasible high level's residual is still ~2e-3 after
 # 300 outer iterations (it falls like nu * gamma_low / gamma_high), above the default
 # tolerance 1e-3: one value against the tolerance would call it infeasible. The fit

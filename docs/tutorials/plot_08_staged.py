@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt
 import torch
 from torch.func import grad, hessian
 
-from lexalm import Batch, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
+from lexalm import IALM, Batch, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -78,7 +78,7 @@ def hierarchical(high, low):
     def make(blocks, x):
         blocks = [ConstraintBlock(b.name, b.cone, priority=b.priority, shape=b.shape, reduction="sum", dtype=F64,
                                   penalty=p) for b, p in zip(blocks, (high, low))]  # fmt: skip
-        return HierarchicalALM(torch.optim.SGD([x], lr=0.0), blocks)
+        return HierarchicalALM(torch.optim.SGD([x], lr=0.0), blocks, method=IALM())
 
     return make
 

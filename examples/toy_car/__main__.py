@@ -34,7 +34,8 @@ from .expert import Expert
 from .train import METHODS, Data, ResumeError, make_blocks, slow_bf16, train, training_seconds
 
 COLUMNS = {"expert": "Expert Controller", "hierarchical": "Hierarchical IALM",
-           "acc_only": "Only Total Acceleration Constraint", "flat": "Both Constraints at Same Level"}  # fmt: skip
+           "acc_only": "Only Total Acceleration Constraint", "flat": "Both Constraints at Same Level",
+           "lexalm": "lexalm defaults (ShiftAware)"}  # fmt: skip
 
 
 def table(results: dict) -> str:

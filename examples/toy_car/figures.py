@@ -24,7 +24,12 @@ from tensordict import TensorDict
 from .config import Config
 from .env import make_track, pedestrian_xy, total_acceleration
 
-LABELS = {"hierarchical": "Hierarchical IALM", "acc_only": "Only total acceleration", "flat": "Both at same level"}
+LABELS = {
+    "hierarchical": "Hierarchical IALM",
+    "acc_only": "Only total acceleration",
+    "flat": "Both at same level",
+    "lexalm": "lexalm defaults",
+}
 TRAVEL = "direction of travel (counter-clockwise)"
 
 
@@ -226,7 +231,8 @@ def table_figure(runs: list[dict], path: Path, title: str, caption: str | None =
             x = k - 0.4 + width * (j + 0.5)
             ax.bar(x, rate, width * 0.9, color=f"C{j % 10}", label=f"seed {r['seed']}" if k == 0 else None)
             ax.errorbar(x, rate, yerr=[[max(rate - lo, 0.0)], [max(hi - rate, 0.0)]], color="k", lw=0.8, capsize=2)
-        ax.plot(k, PAPER[m], "D", color="k", ms=7, label="paper (Table I)" if k == 0 else None)
+        if m in PAPER:  # lexalm's defaults are not in the paper
+            ax.plot(k, PAPER[m], "D", color="k", ms=7, label="paper (Table I)" if k == 0 else None)
     ax.set_xticks(range(len(methods)), [names[m] for m in methods])
     ax.set_ylabel("collision rate [%] (95% interval)")
     ax.set_title(title)

@@ -1,4 +1,5 @@
-"""Behaviour cloning through lexalm.HierarchicalALM: the three methods, with checkpoints and resume.
+"""Behaviour cloning through lexalm.HierarchicalALM: the paper's three methods and lexalm's defaults, with checkpoints
+and resume.
 
 Each inner step draws a uniform minibatch of ``batch`` rows: the BC loss, block
 A's rows, and (``ped_sampling="in_batch"``, the default) block B's rows are
@@ -26,14 +27,16 @@ from tensordict import TensorDict
 from torch import nn
 from tqdm.auto import tqdm
 
-from lexalm import ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
 
 from .config import AccRows, Config
 from .constraints import braking_residual, total_acc_residual
 from .dataset import replay_buffer
 from .env import OBS_DIM
 
-METHODS = ("hierarchical", "acc_only", "flat")
+METHODS = ("hierarchical", "acc_only", "flat", "lexalm")
+"""The paper's three methods (its Algorithm 1 with its penalties: ``lexalm.IALM``) and ``lexalm``: the hierarchical
+method's blocks and priorities under the library's defaults (no penalty given: ``lexalm.ShiftAware``)."""
 
 # The hierarchical method's penalties (B high, A low) by TrainConfig.schedule; "paper" is the appendix's.
 HIERARCHICAL_SCHEDULES = {
@@ -148,6 +151,11 @@ def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
     a_rows, n_b = data.acc_rows(cfg.train.acc_rows), data.ped_rows.numel()
     n_a = data.n if a_rows is None else a_rows.numel()
     harmonic = schedules.Harmonic(5.0)
+    if method == "lexalm":  # the hierarchical method's blocks and priorities, nothing set
+        return [
+            ConstraintBlock("pedestrian", cones.Nonpositive(), priority=0, shape=(n_b,)),
+            ConstraintBlock("total_acc", cones.Nonpositive(), priority=1, shape=(n_a,)),
+        ]
     if method == "hierarchical":
         schedule = cfg.train.schedule
         if schedule not in SCHEDULES:
@@ -172,11 +180,14 @@ def make_blocks(method: str, data: Data, cfg: Config) -> list[ConstraintBlock]:
 
 
 def make_alm(method: str, data: Data, cfg: Config, optimizer: torch.optim.Optimizer) -> HierarchicalALM:
-    """The ALM of ``method`` around ``optimizer``: a HierarchicalALM, or a StagedALM for ``schedule="staged"``."""
+    """The ALM of ``method`` around ``optimizer``: the paper's methods a HierarchicalALM with ``method=IALM()`` (or a
+    StagedALM for ``schedule="staged"``), ``lexalm`` a HierarchicalALM with the defaults."""
     blocks = make_blocks(method, data, cfg)
+    if method == "lexalm":
+        return HierarchicalALM(optimizer, blocks)
     if method == "hierarchical" and cfg.train.schedule == "staged":
         return StagedALM(optimizer, blocks, **STAGED)
-    return HierarchicalALM(optimizer, blocks, check_schedules=method != "flat")
+    return HierarchicalALM(optimizer, blocks, method=IALM(), check_schedules=method != "flat")
 
 
 def a_residual(pred: torch.Tensor, batch: TensorDict, cfg: Config) -> torch.Tensor:

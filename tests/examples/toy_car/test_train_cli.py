@@ -45,7 +45,11 @@ def test_blocks_per_method(tmp_path):
     assert flat["pedestrian"].priority == flat["total_acc"].priority
     # per-row normalization: under "mean" a row weighs penalty / rows, equal for both blocks
     assert abs(flat["pedestrian"].penalty(0) / n_b - flat["total_acc"].penalty(0) / n_a) < 1e-12
-    assert set(METHODS) == {"hierarchical", "acc_only", "flat"}
+    lex = {b.name: b for b in make_blocks("lexalm", data, TINY)}  # the hierarchical method's blocks, nothing set
+    assert {n: (b.priority, b.shape, b.penalty) for n, b in lex.items()} == {
+        n: (b.priority, b.shape, None) for n, b in hier.items()
+    }
+    assert set(METHODS) == {"hierarchical", "acc_only", "flat", "lexalm"}
 
 
 def test_cli_end_to_end_tiny(tmp_path, capsys, monkeypatch):
@@ -60,7 +64,7 @@ def test_cli_end_to_end_tiny(tmp_path, capsys, monkeypatch):
     assert "| Collision Rate (%) |" in out and "Hierarchical IALM" in out
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["preset"] == "tiny" and saved["rollouts"] == TINY.rollouts
-    for m in ("expert", "hierarchical", "acc_only", "flat"):
+    for m in ("expert", "hierarchical", "acc_only", "flat", "lexalm"):
         r = saved["methods"][m]
         assert 0 <= r["collision_rate"] <= 1 and r["collision_ci95"][0] <= r["collision_rate"] <= r["collision_ci95"][1]
         for key in ("collision_rate_event", "events", "acc_violation_step_share", "acc_excess_mean",
@@ -75,7 +79,7 @@ def test_cli_end_to_end_tiny(tmp_path, capsys, monkeypatch):
     import csv
 
     rows = list(csv.DictReader((tmp_path / "training_history.csv").open()))
-    assert len(rows) == 3 * TINY.train.outer and {r["method"] for r in rows} == {"hierarchical", "acc_only", "flat"}
+    assert len(rows) == 4 * TINY.train.outer and {r["method"] for r in rows} == set(METHODS)
     hier = [r for r in rows if r["method"] == "hierarchical"]
     assert [float(r["outer_iteration"]) for r in hier] == [float(i) for i in range(1, TINY.train.outer + 1)]
     assert float(hier[-1]["level1/total_acc/penalty"]) == saved["methods"]["hierarchical"]["report"][
