@@ -1,10 +1,11 @@
 """
-The toy car: three methods, small
-=================================
+The toy car: four methods, small
+================================
 
 The paper's experiment at a size that runs in the docs build: the torchrl
-environment, the expert dataset, the three methods through ``HierarchicalALM``
-and their figures. The full comparison (2000 rollouts, 15 × 1000 steps per
+environment, the expert dataset, the paper's three methods (``method=IALM()``)
+and lexalm's defaults on the hierarchical method's blocks (``lexalm``), all
+through ``HierarchicalALM``, and their figures. The full comparison (2000 rollouts, 15 × 1000 steps per
 method) is ``python -m examples.toy_car``: one seed per run (``--seed``,
 default 0); the README's results repeat it for eight seeds (``--seed 0`` to
 ``--seed 7``), see ``examples/toy_car/README.md`` for them.
@@ -38,7 +39,7 @@ data = Data.build(demos)
 print(f"{data.n} steps, {data.ped_rows.numel()} with the pedestrian visible")
 
 # %%
-# Train the three methods, evaluate them and the expert on the same rollouts.
+# Train the four methods, evaluate them and the expert on the same rollouts.
 rollouts = {"expert": rollout(Expert(cfg.expert, cfg.env, seed=1), cfg, seed=7)}
 for method in METHODS:
     policy, alm, _ = train(method, data, cfg, seed=0, progress=False)
@@ -57,8 +58,8 @@ plt.figure(figsize=(10, 4))
 plt.imshow(plt.imread(out / "fig1.png"))
 plt.axis("off")
 acc = {k: total_acceleration(v["action"], v["state"], cfg.env.wheelbase).flatten() for k, v in rollouts.items()}
-fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), sharey=True)
-for ax, method in zip(axes, METHODS):
+fig, axes = plt.subplots(1, len(METHODS), figsize=(4 * len(METHODS), 3.2), sharey=True)
+for ax, method in zip(axes, METHODS, strict=True):
     ax.hist(acc["expert"], bins=50, alpha=0.5, label="expert")
     ax.hist(acc[method], bins=50, alpha=0.5, label=method)
     ax.axvline(2.5, color="k", ls="--")

@@ -1,6 +1,7 @@
-"""The three-method comparison: ``python -m examples.toy_car [--preset quick|paper] [--seed 0] [--out DIR]``.
+"""The comparison: ``python -m examples.toy_car [--preset quick|paper] [--seed 0] [--out DIR]``.
 
-Builds or loads the dataset, trains hierarchical / acceleration-only / flat
+Builds or loads the dataset, trains the paper's three methods (hierarchical / acceleration-only / flat, its
+Algorithm 1: ``method=lexalm.IALM()``) and ``lexalm`` (the hierarchical blocks under the library's defaults)
 through lexalm.HierarchicalALM, evaluates them and the expert on the same 2000
 closed-loop rollouts, prints Table I, writes results.json and the figures.
 Under ``torchrun --nproc_per_node N -m examples.toy_car`` every rank trains on
