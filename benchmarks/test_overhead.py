@@ -5,6 +5,8 @@
 Each benchmark times one training step; ratios are formed side by side in one run (benchmarks/README.md).
 """
 
+import warnings
+
 import pytest
 import torch
 
@@ -27,8 +29,6 @@ def tiny_lexalm(default: bool = False):
         ConstraintBlock("b", cones.Nonpositive(), priority=1, shape=(2,)),
         ConstraintBlock("c", cones.Zero(), priority=2, shape=(1,)),
     ], check_schedules=False, **({} if default else {"method": IALM()}))  # fmt: skip
-    for _ in range(3 if default else 0):
-        alm.update_multipliers({"a": torch.zeros(1), "b": torch.zeros(2), "c": torch.zeros(1)})
 
     def step():
         loss = 0.5 * (x - C).square().sum()
@@ -37,6 +37,9 @@ def tiny_lexalm(default: bool = False):
         lag.backward()
         alm.step()
 
+    for _ in range(3 if default else 0):
+        step()
+        alm.update_multipliers({"a": torch.zeros(1), "b": torch.zeros(2), "c": torch.zeros(1)})
     return step
 
 
@@ -129,8 +132,10 @@ def mlp_alm(opt: torch.optim.Optimizer, default: bool = False) -> HierarchicalAL
         ], method=IALM())  # fmt: skip
     alm = HierarchicalALM(opt, [ConstraintBlock("ped", cones.Nonpositive(), priority=0, shape=(N,)),
                                 ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,))])  # fmt: skip
-    for _ in range(2):  # witnesses: both levels frozen
-        alm.update_multipliers({"ped": torch.zeros(N), "acc": torch.zeros(N)})
+    with warnings.catch_warnings():  # no step has run: the method says it cannot see gradients, as it should
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(2):  # witnesses: both levels frozen
+            alm.update_multipliers({"ped": torch.zeros(N), "acc": torch.zeros(N)})
     return alm
 
 

@@ -61,19 +61,25 @@ import torch
 from torch import Tensor
 
 from . import functional as F
-from .cones import Enlarged, row_norms
+from .cones import ConvexSet, Enlarged, row_norms
 from .method import Advance, View
 from .multipliers import Checked
 from .problem import Problem
 from .report import RowStats
 from .residuals import Rows, table_shape
-from .stages import Calm, Notes, Progress, StagedState, Stages, largest, row_max_abs
+from .stages import Calm, Notes, Progress, StagedState, Stages, gradient_norm, largest, row_max_abs
 from .state import Decision
 from .tables import TablesView, Write
 from .update import ChunkResult
 from .weights import table_rows
 
 __all__ = ["ShiftAware", "ShiftState"]
+
+NO_GRADIENT = (
+    "ShiftAware (lexalm's default method): the parameters have no gradients at this outer update and no step ran "
+    "since the last one (set to None after the step?); without them it cannot tell exact inner solves from inexact "
+    "ones, and stays in its inexact regime"
+)
 
 
 @dataclass(frozen=True)
@@ -222,7 +228,7 @@ class ShiftAware:
         level, stage = view.problem.level_of[name], state.stages.stage
         if level < stage and level in state.elastic:
             lam = view.tables.gather("multipliers", name, rows)
-            cone = self._enlarged(view, name, rows)
+            cone = self._frozen_set(view, state, name, rows)
             return F.penalty_term(rows.values, lam, view.penalties.tensors[name], cone, view.problem.reduction(name))
         if level == stage and not state.exact:
             lam = view.tables.gather("multipliers", name, rows)
@@ -236,7 +242,7 @@ class ShiftAware:
         if level < stage and level in state.elastic:
             lam = view.tables.gather("multipliers", name, rows)
             with torch.no_grad():
-                c, cone = rows.values.detach(), self._enlarged(view, name, rows)
+                c, cone = rows.values.detach(), self._frozen_set(view, state, name, rows)
                 new = F.multiplier_update(c, lam, gamma, cone).to(block.dtype)
                 left = F.shift_estimate(c, lam, gamma, cone)  # what the enlarged constraint still misses
                 s = view.tables.gather("shifts", name, rows)
@@ -262,6 +268,14 @@ class ShiftAware:
         start = {n: t.to(device) for n, t in state.start.items()}
         return replace(state, stages=state.stages.to(device), hold=hold, start=start)
 
+    def _frozen_set(self, view: View, state: ShiftState, name: str, rows: Rows) -> ConvexSet:
+        """A frozen level's set: its cone where it was frozen feasible (its shift 0: the enlarged set is the cone,
+        and the plain cone is cheaper to differentiate), else :meth:`_enlarged`."""
+        level = view.problem.level_of[name]
+        if any(k == level and why in ("witness", "empty") for k, _, why in state.freezes):
+            return view.problem.blocks[name].cone
+        return self._enlarged(view, name, rows)
+
     def _enlarged(self, view: View, name: str, rows: Rows) -> Enlarged:
         """A frozen level's set: its cone enlarged by its rows' frozen shift norms, times 1 + margin."""
         shift = view.tables.gather("shifts", name, rows)
@@ -279,7 +293,7 @@ class ShiftAware:
             return Advance(replace(state, stages=done.state, freezes=state.freezes + freezes), done.writes,
                            done.notes)  # fmt: skip
         notes = Notes(state.stages.progress.warned)
-        grad = self.stages(view)._gradient(view, gradient, notes)
+        grad = gradient_norm(view, gradient, notes, NO_GRADIENT)
         progress = replace(state.stages.progress, warned=frozenset(notes.warned))
         progress, _ = progress.stationary(grad, self.GRAD_TOL)
         state = replace(state, stages=replace(state.stages, progress=progress))

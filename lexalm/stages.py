@@ -91,6 +91,7 @@ __all__ = [
     "StagedState",
     "Stages",
     "calm_window",
+    "gradient_norm",
     "largest",
     "row_max_abs",
 ]
@@ -607,20 +608,7 @@ class Stages:
         return replace(pin, scale=2 * pin.scale, moved=moved), _added(tables, pin, pin.scale)
 
     def _gradient(self, view: View, stepped: Tensor | None, notes: Notes) -> float | None:
-        """The gradient norm at the last :meth:`~StagedALM.step` since the last update, else of the parameters'
-        ``.grad`` now (as a custom solver leaves it); None (with a warning, once) when there is none."""
-        if stepped is not None:
-            return math.sqrt(float(stepped))
-        params = [p for p in view.parameters() if p.grad is not None]
-        if params:
-            return math.sqrt(float(grad_sq_norm(params)))
-        notes.once(
-            "gradients",
-            "StagedALM: the parameters have no gradients at this outer update and no StagedALM.step ran since the "
-            "last one (set to None after the step?); without them a stage cannot tell a settled shift from a "
-            "stalled solver, and ends only by max_stage_iterations",
-        )
-        return None
+        return gradient_norm(view, stepped, notes, NO_GRADIENT)
 
     def decisions(self, view: View, state: StagedState) -> list[Decision]:
         """A level whose stage has ended has its frozen shift: infeasible if it is above ``feasibility_tol`` by more
@@ -781,6 +769,25 @@ class Stages:
         seen, confirmed = ({n: m.cpu().clone() for n, m in masks[key].items()} for key in ("seen", "confirmed"))
         grad = None if grad is None else float(grad)
         return Progress(seen, confirmed, grad, grad_max, last_change, warned, snaps, missing), caps, calm
+
+
+NO_GRADIENT = (
+    "StagedALM: the parameters have no gradients at this outer update and no step ran since the last one (set to "
+    "None after the step?); without them a stage cannot tell a settled shift from a stalled solver, and ends only by "
+    "max_stage_iterations"
+)
+
+
+def gradient_norm(view: View, stepped: Tensor | None, notes: Notes, missing: str) -> float | None:
+    """The gradient norm at the last step since the last update (``stepped``, its square), else of the parameters'
+    ``.grad`` now (as a custom solver leaves it); None, with the warning ``missing`` (once), when there is none."""
+    if stepped is not None:
+        return math.sqrt(float(stepped))
+    params = [p for p in view.parameters() if p.grad is not None]
+    if params:
+        return math.sqrt(float(grad_sq_norm(params)))
+    notes.once("gradients", missing)
+    return None
 
 
 def largest(gaps: Iterable[Tensor]) -> float:

@@ -264,3 +264,12 @@ def test_enlarged_projects_onto_the_set_within_its_radius_of_the_cone():
     distance = float((p - cones.SecondOrder().project(p)).norm())
     assert distance == pytest.approx(1.0)  # on the enlarged set's boundary, along the normal of the cone
     assert torch.equal(soc.project(p), p)  # a projection: idempotent
+
+
+def test_an_update_without_gradients_is_said_in_the_default_s_own_words():
+    """Before, the default's warning began "StagedALM:" and named StagedALM.step, which a user of
+    HierarchicalALM(optimizer, blocks) never called."""
+    x = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.01), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,))])
+    with pytest.warns(RuntimeWarning, match=r"^ShiftAware \(lexalm's default method\): the parameters have no gr"):
+        alm.update_multipliers({"a": x.detach()})
