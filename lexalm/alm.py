@@ -4,7 +4,8 @@ The user's inner loop minimizes :meth:`HierarchicalALM.lagrangian` with the base
 optimizer (:meth:`~HierarchicalALM.step`); after it,
 :meth:`~HierarchicalALM.update_multipliers` takes the residuals at the iterate. What the
 Lagrangian holds and how the multipliers move is the method's (:mod:`lexalm.method`;
-the paper's Algorithm 1, :class:`~lexalm.method.IALM`, by default): the shell parses and
+by default :class:`~lexalm.shift.ShiftAware`; the paper's Algorithm 1 is
+:class:`~lexalm.method.IALM`): the shell parses and
 checks, plans and applies. Every change of state is checked into a
 :class:`~lexalm.plan.Plan` first, and :meth:`HierarchicalALM._apply` is the one code that
 writes: the tables (:mod:`lexalm.tables`), the outer state, the method's state and the
@@ -179,11 +180,14 @@ class HierarchicalALM(WrappedOptimizer):
         return self
 
     def __repr__(self) -> str:
-        schedules = self._view().schedules()
-        blocks = ", ".join(f"{n}(level={self._problem.level_of[n]}, {b.cone!r}, penalty={schedules[n]!r})"
+        """The blocks with the penalties in force (a method's own, or the schedules' at this outer iteration) and the
+        method."""
+        given = self._penalties.values
+        blocks = ", ".join(f"{n}(level={self._problem.level_of[n]}, {b.cone!r}, penalty="
+                           f"{format(given[n], 'g') if n in given else 'not set until the shapes are known'})"
                            for n, b in self._problem.blocks.items())  # fmt: skip
-        name, i = type(self).__name__, self.outer_iteration
-        return f"{name}(outer_iteration={i}, blocks=[{blocks}], optimizer={self.optimizer!r})"
+        name, i, method = type(self).__name__, self.outer_iteration, self._method
+        return f"{name}(outer_iteration={i}, method={method!r}, blocks=[{blocks}], optimizer={self.optimizer!r})"
 
     def __getstate__(self) -> dict[str, Any]:
         """Everything but the hooks (as for a torch optimizer: a copy starts without them) and the process group."""

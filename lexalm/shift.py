@@ -11,7 +11,9 @@ same iterates.
 
 **Two regimes**, chosen by the evidence of the inner solves. It starts in the *inexact* one
 and switches, for good, to the *exact* one at the first outer update whose inner solve ended
-stationary (gradient norm at most 1e-6) on float64 parameters:
+stationary (gradient norm at most 1e-6) on float64 parameters; the stages then start again from
+the top level (a shift frozen by the inexact rules is not kept), and a warning says so, with the
+new penalties (a fixed-step optimizer must suit them):
 
 - *Exact inner solves*: :class:`~lexalm.stages.Stages` (the objective off during the stages,
   so every frozen shift is exact; the ALM on each feasible stage problem converges linearly),
@@ -75,6 +77,11 @@ from .weights import table_rows
 
 __all__ = ["ShiftAware", "ShiftState"]
 
+OWNER = "ShiftAware (lexalm's default method)"
+EXACT_ADVICE = (
+    "it runs the stages of exact inner solves since an inner solve ended stationary in float64: solve every inner "
+    "problem to stationarity (LBFGS to a small gradient), or give method=lexalm.IALM()"
+)
 NO_GRADIENT = (
     "ShiftAware (lexalm's default method): the parameters have no gradients at this outer update and no step ran "
     "since the last one (set to None after the step?); without them it cannot tell exact inner solves from inexact "
@@ -195,7 +202,7 @@ class ShiftAware:
             u = (1e-3 / tol) ** 2
             self._exact_stages[tol] = Stages(penalty=self.exact_penalty * u, distance_weight=u, tol=1e-6 * tol,
                                              grad_tol=self.GRAD_TOL, window=self.window, rtol=self.rtol,
-                                             raise_last=True)  # fmt: skip
+                                             raise_last=True, owner=OWNER, advice=EXACT_ADVICE)  # fmt: skip
         return self._exact_stages[tol]
 
     # ------------------------------------------------------------------ the method
@@ -306,15 +313,28 @@ class ShiftAware:
         return Advance(state, tuple(writes), tuple(notes.notes))
 
     def _to_exact(self, view: View, state: ShiftState, notes: tuple) -> Advance[ShiftState]:
-        """Switch to the exact regime: the open level starts its stage again (no multipliers, no estimates)."""
-        level = view.problem.levels[state.stages.stage] if state.stages.stage < len(view.problem.levels) else ()
-        writes = [Write.load("estimates", n, Checked(None, None)) for n in level]
-        for n in level:
+        """Switch to the exact regime: the stages start again from the top level (no multipliers, shifts or
+        estimates: a shift frozen by the inexact rules, with its margin, is not kept), and the switch is said."""
+        writes: list[Write] = []
+        for n in view.problem.blocks:
+            writes += [Write.load("estimates", n, Checked(None, None)), Write.load("shifts", n, Checked(None, None))]
             values = view.tables.values("multipliers", n)
             if values is not None:
                 writes.append(Write.rows("multipliers", n, None, torch.zeros_like(values)))
-        stages = replace(state.stages, progress=Progress(warned=state.stages.progress.warned))
-        return Advance(replace(state, stages=stages, exact=True, phase="grow", hold=()), tuple(writes), notes)
+        u = (1e-3 / view.feasibility_tol) ** 2
+        stages = self.stages(view)
+        said = (
+            f"{OWNER}: the inner solve ended stationary (gradient norm <= "
+            f"{self.GRAD_TOL:g}) on float64 parameters at outer iteration {view.outer.iteration}, so from here its "
+            f"stages are those of exact inner solves, started again from the top level: penalty "
+            f"{self.exact_penalty * u:g}, raised up to {stages.max_penalty:g} where a stage is slow (the inexact "
+            f"regime's were {self.frozen_penalty * u:g} and {self.open_penalty * u:g}); a fixed-step optimizer (SGD) "
+            "needs a step below 2 / curvature at these penalties",
+            RuntimeWarning,
+        )
+        fresh = StagedState(progress=Progress(warned=state.stages.progress.warned))
+        state = replace(state, stages=fresh, exact=True, phase="grow", elastic=frozenset(), hold=(), start={})
+        return Advance(state, tuple(writes), (*notes, said))
 
     def _advance_open(
         self, view: View, state: ShiftState, results: Mapping[str, list[ChunkResult]]

@@ -306,6 +306,8 @@ class Stages:
         raise_last: Raise the last stage's penalty too, by the same rule (off by default: the shifted problem's ALM
             then keeps ``penalty``): an answer whose multipliers are large (a steep trade-off with the objective)
             builds them at :math:`\gamma` times the violation per update, slowly at a bounded penalty.
+        advice, owner: What the warning of a stage that does not settle advises and whose it says it is (the
+            method that runs these stages; not settings, so not checked on a load).
     """
 
     name = "Stages"
@@ -327,7 +329,10 @@ class Stages:
         max_stage_iterations: int | Sequence[int] | None = None,
         max_penalty: float | None = None,
         raise_last: bool = False,
+        advice: str = "set max_stage_iterations, or solve the inner problems to stationarity",
+        owner: str = "StagedALM",
     ) -> None:
+        self.advice, self.owner = advice, owner  # what its warnings say (not a setting: not checked on load)
         self.raise_last = flag(raise_last, "raise_last")
         self.stage_penalty = positive_finite(penalty, "penalty")
         self.max_penalty = MAX_BOOST * self.stage_penalty if max_penalty is None else positive_finite(
@@ -510,9 +515,9 @@ class Stages:
 
     def _stalled(self, stage: int, ran: int, change: float, missing: float) -> str:
         return (
-            f"StagedALM: stage {stage} has not settled after {ran} outer iterations (the estimate's change "
+            f"{self.owner}: stage {stage} has not settled after {ran} outer iterations (the estimate's change "
             f"{change:.3g}, the constraints above missing {missing:.3g}, tol {self.tol:g}); inexact inner solves "
-            "never settle to tol: set max_stage_iterations, or solve the inner problems to stationarity"
+            f"never settle to tol: {self.advice}"
         )
 
     def _end_stage(

@@ -10,6 +10,7 @@ shift is known. And the method's own contract: given penalties refused, checkpoi
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
@@ -273,3 +274,31 @@ def test_an_update_without_gradients_is_said_in_the_default_s_own_words():
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.01), [ConstraintBlock("a", cones.Nonpositive(), shape=(1,))])
     with pytest.warns(RuntimeWarning, match=r"^ShiftAware \(lexalm's default method\): the parameters have no gr"):
         alm.update_multipliers({"a": x.detach()})
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_a_late_switch_to_exact_solves_starts_the_stages_again_and_reaches_the_answer():
+    """Case 7, the first 8 inner solves reported non-stationary (a gradient left at 1: the inexact regime freezes
+    the levels with its 4% margin), then exact: the switch is said, the stages start again from the top level, and
+    the run ends within 1e-6 of the answer. Before, the levels the inexact rules had frozen were kept: the answer
+    stayed off by the margin's share (the red team's three-level case under float64 Adam: 0.036 off for good)."""
+    from problems import newton_solve
+
+    case = CASE["7"]
+    x = torch.tensor(case.c, dtype=F64).requires_grad_(True)
+    blocks = [ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+              for k, b in enumerate(case.blocks)]  # fmt: skip
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.0), blocks)
+    frozen_inexactly = None
+    for i in range(40):
+        newton_solve(alm, case, x)
+        if i < 8:
+            x.grad = torch.ones_like(x)  # as an inexact solver leaves it
+        said = pytest.warns(RuntimeWarning, match="started again from the top level")
+        with said if i == 8 else contextlib.nullcontext():
+            alm.update_multipliers(residuals(case, x.detach()))
+        if i == 7:
+            frozen_inexactly = alm._state.stages.stage
+    assert frozen_inexactly >= 1 and alm._state.exact  # level 0 frozen by the inexact rules, then the switch
+    assert [k for k, _, why in alm._state.freezes if why == "exact"] == [0, 1]
+    assert float((x.detach() - torch.tensor(case.answer, dtype=F64)).norm()) <= 1e-6
