@@ -199,7 +199,7 @@ class ShiftAware:
         """The exact regime's stages, in the tolerance's units."""
         tol = view.feasibility_tol
         if tol not in self._exact_stages:
-            u = (1e-3 / tol) ** 2
+            u = unit(view)
             self._exact_stages[tol] = Stages(penalty=self.exact_penalty * u, distance_weight=u, tol=1e-6 * tol,
                                              grad_tol=self.GRAD_TOL, window=self.window, rtol=self.rtol,
                                              raise_last=True, owner=OWNER, advice=EXACT_ADVICE)  # fmt: skip
@@ -216,7 +216,7 @@ class ShiftAware:
         return ShiftState()
 
     def in_force(self, view: View, state: ShiftState, penalties: Mapping[str, float]) -> dict[str, float]:
-        u = (1e-3 / view.feasibility_tol) ** 2
+        u = unit(view)
         if state.exact:
             return {n: state.stages.boost * self.exact_penalty * u for n in penalties}
         levels, stage = view.problem.levels, state.stages.stage
@@ -321,7 +321,7 @@ class ShiftAware:
             values = view.tables.values("multipliers", n)
             if values is not None:
                 writes.append(Write.rows("multipliers", n, None, torch.zeros_like(values)))
-        u = (1e-3 / view.feasibility_tol) ** 2
+        u = unit(view)
         stages = self.stages(view)
         said = (
             f"{OWNER}: the inner solve ended stationary (gradient norm <= "
@@ -441,6 +441,12 @@ class ShiftAware:
         hold = tuple({n: internal(n, t) for n, t in snap.items()} for snap in hold)
         start = {n: internal(n, t) for n, t in start.items()}
         return ShiftState(stages, exact, phase, elastic, hold, start, freezes)
+
+
+def unit(view: View) -> float:
+    r"""The penalties' unit :math:`u = (10^{-3}/\text{tol})^2`: residuals and tolerance scaled together by
+    :math:`\sigma` scale every penalty by :math:`1/\sigma^2`, which leaves the iterates unchanged."""
+    return (1e-3 / view.feasibility_tol) ** 2
 
 
 def _calm(snaps: tuple[Mapping[str, Tensor], ...], window: int, tol: float, rtol: float,
