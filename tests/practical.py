@@ -155,10 +155,20 @@ def outcome(problem: Problem, reports: list, objective: float | None = None) -> 
     }
 
 
+_EXACT: dict[str, tuple[float, list[float]]] = {}
+
+
 def exact(problem: Problem) -> tuple[float, list[float]]:
     """The exact lexicographic answer in function space (the predictions at the points free), by cvxpy level by
     level (:func:`exact.lexicographic`): the objective mean (f - y)^2 at the answer and each level's least violation.
-    Every residual is affine in f: its rows and offsets are read off its Jacobian at f = 0."""
+    Every residual is affine in f: its rows and offsets are read off its Jacobian at f = 0. Solved once per problem
+    (the problems are fixed by their names)."""
+    if problem.name not in _EXACT:
+        _EXACT[problem.name] = _solve(problem)
+    return _EXACT[problem.name]
+
+
+def _solve(problem: Problem) -> tuple[float, list[float]]:
     import numpy as np
     from exact import QPLevel, lexicographic
 
