@@ -302,3 +302,15 @@ def test_a_late_switch_to_exact_solves_starts_the_stages_again_and_reaches_the_a
     assert frozen_inexactly >= 1 and alm._state.exact  # level 0 frozen by the inexact rules, then the switch
     assert [k for k, _, why in alm._state.freezes if why == "exact"] == [0, 1]
     assert float((x.detach() - torch.tensor(case.answer, dtype=F64)).norm()) <= 1e-6
+
+
+def test_repr_shows_the_method_and_the_penalties_in_force():
+    """Before, it showed the paper method's default schedules (Polynomial, Harmonic), which the default never uses."""
+    x = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.01), [
+        ConstraintBlock("a", cones.Nonpositive(), priority=0, shape=(1,)),
+        ConstraintBlock("b", cones.Nonnegative(), priority=1, shape=(1,))])  # fmt: skip
+    text = repr(alm)
+    assert "method=ShiftAware(" in text and "Polynomial" not in text and "Harmonic" not in text
+    assert f"a(level=0, Nonpositive(), penalty={alm.penalty('a'):g})" in text
+    assert alm.penalty("a") == 150.0  # frozen_penalty times u = 1 at the default tol
