@@ -5,14 +5,13 @@ priorities and their own penalty schedules; the iterates converge to the
 lexicographic closest-feasible problem.
 """
 
-from . import cones, functional, method, schedules
+from . import cones, functional, method, methods, schedules
 from .alm import HierarchicalALM
 from .batch import Batch, BatchReport, BatchUpdate
 from .block import ConstraintBlock
-from .method import IALM
+from .methods import IALM, ShiftAware
 from .report import BlockReport, LevelReport, Report
 from .schedules import ScheduleWarning
-from .shift import ShiftAware
 from .staged import StagedALM
 from .update import OuterUpdate
 
@@ -36,5 +35,6 @@ __all__ = [
     "cones",
     "functional",
     "method",
+    "methods",
     "schedules",
 ]

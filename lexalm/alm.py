@@ -4,8 +4,8 @@ The user's inner loop minimizes :meth:`HierarchicalALM.lagrangian` with the base
 optimizer (:meth:`~HierarchicalALM.step`); after it,
 :meth:`~HierarchicalALM.update_multipliers` takes the residuals at the iterate. What the
 Lagrangian holds and how the multipliers move is the method's (:mod:`lexalm.method`;
-by default :class:`~lexalm.shift.ShiftAware`; the paper's Algorithm 1 is
-:class:`~lexalm.method.IALM`): the shell parses and
+by default :class:`~lexalm.methods.shift.ShiftAware`; the paper's Algorithm 1 is
+:class:`~lexalm.methods.ialm.IALM`): the shell parses and
 checks, plans and applies. Every change of state is checked into a
 :class:`~lexalm.plan.Plan` first, and :meth:`HierarchicalALM._apply` is the one code that
 writes: the tables (:mod:`lexalm.tables`), the outer state, the method's state and the
@@ -29,11 +29,11 @@ from .block import ConstraintBlock
 from .checkpoint import FORMAT_VERSION, dump_outer
 from .distributed import sync_for
 from .method import Method, View
+from .methods.shift import ShiftAware
 from .problem import Problem
 from .report import Report, build
 from .residuals import Residual, Rows, check_values
 from .schedules import ScheduleWarning, check_hierarchy
-from .shift import ShiftAware
 from .state import OuterState, Penalties
 from .stopping import grad_sq_norm
 from .tables import Tables
@@ -65,8 +65,8 @@ class HierarchicalALM(WrappedOptimizer):
     Args:
         optimizer: The base optimizer, already built on the model's parameters.
         blocks: The constraint blocks (unique names).
-        method: The algorithm (:mod:`lexalm.method`). Default: :class:`~lexalm.shift.ShiftAware`, which finds each
-            level's least violation and solves the shifted, feasible problem with bounded penalties;
+        method: The algorithm (:mod:`lexalm.methods`). Default: :class:`~lexalm.methods.shift.ShiftAware`, which finds
+            each level's least violation and solves the shifted, feasible problem with bounded penalties;
             ``method=lexalm.IALM()`` is the paper's Algorithm 1 with the blocks' penalty schedules.
         device: Where the multiplier tables live (default: the device of the
             optimizer's first parameter).

@@ -284,7 +284,7 @@ class Enlarged(ConvexSet):
 
     the norm over a row's trailing dims (as :meth:`ConvexSet.violation`). It is how a level whose least violation
     is known becomes a *feasible* constraint: "violate no row by more than its share of the least violation"
-    (:class:`lexalm.shift.ShiftAware`). With :math:`\rho_r` the rows' optimal shifts exactly, the points of the
+    (:class:`lexalm.methods.shift.ShiftAware`). With :math:`\rho_r` the rows' optimal shifts exactly, the points of the
     level's solution set are those of the enlarged set (the least violation is reached nowhere else).
 
     Args:

@@ -1,7 +1,7 @@
-"""StagedALM: a :class:`~lexalm.HierarchicalALM` whose method is :class:`~lexalm.stages.Stages`, under its own name.
+"""StagedALM: a :class:`~lexalm.HierarchicalALM` whose method is :class:`~lexalm.methods.stages.Stages`, by name.
 
-Its stages, settings and checkpoints are the method's (:mod:`lexalm.stages`); this class only builds the ALM (one
-constant penalty for every block) and names what a user reads of the stages.
+Its stages, settings and checkpoints are the method's (:mod:`lexalm.methods.stages`); this class only builds the ALM
+(one constant penalty for every block) and names what a user reads of the stages.
 """
 
 from __future__ import annotations
@@ -15,8 +15,10 @@ from torch.optim import Optimizer
 
 from .alm import HierarchicalALM
 from .block import ConstraintBlock
+from .methods.evidence import Calm, calm_window
+from .methods.stage_state import Capped
+from .methods.stages import STALL_WARNING, Stages
 from .schedules import Constant
-from .stages import STALL_WARNING, Calm, Capped, Stages, calm_window
 
 __all__ = ["STALL_WARNING", "Calm", "Capped", "StagedALM", "Stages", "calm_window"]
 
@@ -24,7 +26,8 @@ __all__ = ["STALL_WARNING", "Calm", "Capped", "StagedALM", "Stages", "calm_windo
 class StagedALM(HierarchicalALM):
     r"""Level-by-level shifts, then the shifted problem: the lexicographic answer in tens of outer iterations.
 
-    A :class:`~lexalm.HierarchicalALM` whose method is :class:`~lexalm.stages.Stages` (see :mod:`lexalm.stages`).
+    A :class:`~lexalm.HierarchicalALM` whose method is :class:`~lexalm.methods.stages.Stages` (see
+    :mod:`lexalm.methods.stages`).
     The user's loop is the same (minimize :meth:`lagrangian`, then :meth:`update_multipliers` or
     :meth:`outer_update`); what the Lagrangian contains changes with :attr:`stage`.
 

@@ -1,0 +1,82 @@
+"""The paper's method: Algorithm 1 of Andrews, Carpentier & Sathya, for any number of levels."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .. import functional as F
+from ..method import Advance, View
+from ..problem import Problem
+from ..report import RowStats
+from ..residuals import Rows
+from ..state import Decision
+from ..update import ChunkResult
+
+__all__ = ["IALM"]
+
+
+class IALM:
+    r"""Algorithm 1 of the paper, for any number of levels: each block's penalty from its schedule, and
+
+    .. math:: \lambda^{i+1} = -\gamma_i\,\bigl(z - P_{\mathcal K}(z)\bigr), \qquad z = C(u^{i+1}) - \lambda^i/\gamma_i;
+
+    the levels' statuses from the history of their figures (:mod:`lexalm.status`). No state of its own.
+
+    Example:
+        >>> from lexalm.methods import IALM
+        >>> IALM().key is None, IALM().tables
+        (True, ())
+    """
+
+    name = "IALM"
+    schedules = True
+    key = None
+    tables: tuple[str, ...] = ()
+    observes_steps = False
+
+    def initial(self, problem: Problem) -> None:
+        return None
+
+    def in_force(self, view: View, state: None, penalties: Mapping[str, float]) -> dict[str, float]:
+        return dict(penalties)
+
+    def objective_term(self, view: View, state: None, objective: Tensor) -> Tensor:
+        return objective
+
+    def term(self, view: View, state: None, name: str, rows: Rows) -> Tensor:
+        lam = view.tables.gather("multipliers", name, rows)
+        gamma, block = view.penalties.tensors[name], view.problem.blocks[name]
+        return F.penalty_term(rows.values, lam, gamma, block.cone, view.problem.reduction(name))
+
+    def evaluate(self, view: View, state: None, name: str, rows: Rows) -> ChunkResult:
+        block, gamma = view.problem.blocks[name], view.penalties.tensors[name]
+        lam = view.tables.gather("multipliers", name, rows)
+        with torch.no_grad():
+            c = rows.values.detach()
+            new = F.multiplier_update(c, lam, gamma, block.cone).to(block.dtype)
+            stats = RowStats.of(block.cone.displacement(c), F.shift_estimate(c, lam, gamma, block.cone))
+        return ChunkResult(rows.index, new, stats)
+
+    def advance(
+        self, view: View, state: None, results: Mapping[str, list[ChunkResult]], gradient: Tensor | None
+    ) -> Advance[None]:
+        return Advance(None)
+
+    def decisions(self, view: View, state: None) -> list[Decision]:
+        return view.outer.decisions(view.problem.levels, view.feasibility_tol)
+
+    def dump(self, state: None) -> dict[str, Any]:
+        return {}
+
+    def check_saved(self, view: View, saved: Mapping[str, Any], state_dict: Mapping[str, Any]) -> None:
+        return None
+
+    def to(self, state: None, device: torch.device) -> None:
+        return None
+
+    def __repr__(self) -> str:
+        return "IALM()"
