@@ -7,7 +7,7 @@ $(PY):
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q $(TORCH)
 
-.PHONY: demo quickstart test lint convergence docs bench bench-smoke bench-dist
+.PHONY: demo quickstart test test-fast lint convergence docs bench bench-smoke bench-dist
 demo: $(PY)  # the main job: the toy-car comparison, quick preset (11.5 minutes on 2 CPU cores: README)
 	$(PY) -m pip install -q -e ".[examples]"
 	$(PY) -m examples.toy_car --preset quick --out toy_car_results
@@ -19,6 +19,16 @@ quickstart: $(PY)
 test: $(PY)
 	$(PY) -m pip install -q -e ".[test]"
 	$(PY) -m pytest
+
+# The unit run: every module's unit tests and the doctests, about a minute on 2 CPU cores. It leaves out the tests
+# marked slow (tests/conftest.py's SLOW: seconds each): test_convergence.py and test_practical.py whole; the
+# runs to a limit in test_alm.py, test_batch.py, test_shift.py, test_staged.py and test_status.py; the quickstart and
+# the toy car end to end (CLI, lock and resume runs, datasets, figures, the 2000-rollout expert); Batch's Adam loops;
+# the spawned ranks of test_distributed.py; vmap and a fullgraph compile; test_design.py's watch of every write.
+# `make test` runs all.
+test-fast: $(PY)
+	$(PY) -m pip install -q -e ".[test]"
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow"
 
 lint: $(PY)
 	$(PY) -m pip install -q "ruff>=0.6"

@@ -1,4 +1,4 @@
-"""Sphinx configuration: autodoc + napoleon (Google style), doctest, sphinx-gallery tutorials, furo."""
+"""Sphinx configuration: autodoc + napoleon (Google style), doctest, sphinx-gallery tutorials, MyST, furo."""
 
 import os
 import sys
@@ -20,6 +20,7 @@ extensions = [
     "sphinx.ext.mathjax",
     "sphinx.ext.viewcode",
     "sphinx_gallery.gen_gallery",
+    "myst_parser",  # docs/design.md, included by design.rst
 ]
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
