@@ -16,17 +16,16 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterable, Mapping
-from functools import partial
 from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
+from . import checkpoint, records
 from . import plan as plans
 from ._checks import flag, positive_finite
 from .block import ConstraintBlock
-from .checkpoint import FORMAT_VERSION, dump_outer
 from .distributed import sync_for
 from .method import Method, View
 from .methods.shift import ShiftAware
@@ -37,7 +36,7 @@ from .schedules import ScheduleWarning, check_hierarchy
 from .state import OuterState, Penalties
 from .stopping import grad_sq_norm
 from .tables import Tables
-from .update import Note, OuterUpdate
+from .update import ChunkResult, Chunks, Note, OuterUpdate, PreparedLoad, warn
 from .wrapped import WrappedOptimizer
 
 __all__ = ["HierarchicalALM"]
@@ -72,8 +71,10 @@ class HierarchicalALM(WrappedOptimizer):
             optimizer's first parameter).
         multipliers: Optional initial multipliers per block name, in the
             paper's sign (:math:`\lambda\in-\mathcal K^\circ`); default 0.
-        feasibility_tol: Tolerance of the report's status rule (see
-            :mod:`lexalm.status`).
+        feasibility_tol: The tolerance, fixed for the run: the status rule's (a level whose least violation is
+            within it reads feasible; :mod:`lexalm.status`) and the default method's units (its penalties scale
+            with :math:`(10^{-3}/\text{tol})^2`, so residuals and ``feasibility_tol`` scaled together give the same
+            iterates). Give it in your residuals' units: the default 1e-3 suits residuals of order 1.
         check_values: Also check values (NaN/Inf, index range, duplicates) in
             :meth:`lagrangian`. Off by default: the checks synchronize with the
             device at every step. :meth:`update_multipliers` always checks.
@@ -119,7 +120,7 @@ class HierarchicalALM(WrappedOptimizer):
             raise TypeError("optimizer is already a HierarchicalALM; wrap the base optimizer once")
         method = ShiftAware() if method is None else method
         problem = Problem(blocks, check_weights=flag(check_schedules, "check_schedules") and method.schedules)
-        self.feasibility_tol = positive_finite(feasibility_tol, "feasibility_tol")
+        self._tol = positive_finite(feasibility_tol, "feasibility_tol")
         self.check_values = flag(check_values, "check_values")
         super().__init__(optimizer)
         self._problem, self._method = problem, method
@@ -143,8 +144,27 @@ class HierarchicalALM(WrappedOptimizer):
     # ------------------------------------------------------------------ accessors
     @property
     def method(self) -> Method[Any]:
-        """The algorithm (:mod:`lexalm.method`)."""
+        """The algorithm (:mod:`lexalm.methods`)."""
         return self._method
+
+    @property
+    def method_state(self) -> Any:
+        """The method's state: a frozen record (``None`` for the paper's method), replaced whole at every update and
+        load; read it, e.g. ``alm.method_state.freezes`` under the default :class:`~lexalm.ShiftAware`."""
+        return self._state
+
+    @property
+    def feasibility_tol(self) -> float:
+        """The tolerance given at construction (the status rule's, and the default method's units); read-only."""
+        return self._tol
+
+    @feasibility_tol.setter
+    def feasibility_tol(self, value: object) -> None:
+        raise AttributeError(
+            f"feasibility_tol is fixed at construction ({self._tol:g}): it is the status rule's tolerance and the "
+            "default method's units, in which its penalties and evidence are kept; build a new HierarchicalALM "
+            f"with feasibility_tol={value!r} (and load_state_dict from this one, if the problem is the same)"
+        )
 
     @property
     def outer_iteration(self) -> int:
@@ -176,7 +196,7 @@ class HierarchicalALM(WrappedOptimizer):
         torch.empty(0, device=device)  # an unavailable device fails here, before anything moved
         device = torch.device(device)
         self._apply(plans.Plan(self._version, device=device, outer=self._outer.to(device),
-                              method=self._method.to(self._state, device)))  # fmt: skip
+                              method=records.to(self._state, device)))  # fmt: skip
         return self
 
     def __repr__(self) -> str:
@@ -199,6 +219,8 @@ class HierarchicalALM(WrappedOptimizer):
         return {k: v for k, v in super().__getstate__().items() if k != "_sync"}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        if "feasibility_tol" in state:  # pickled by a lexalm whose tolerance was a plain attribute
+            state = {**state, "_tol": state.pop("feasibility_tol")}
         super().__setstate__(state)
         self._sync = sync_for(self._process_group)
 
@@ -271,9 +293,7 @@ class HierarchicalALM(WrappedOptimizer):
         Nothing is written if a chunk fails, a block was never given, or a row
         is given twice.
         """
-        parse, evaluate = partial(self._parse, require_all=False), lambda n, r: plans.evaluate(self._now(), n, r)
-        return OuterUpdate(self._problem.blocks, parse, evaluate, lambda c: plans.update(self._now(), c), self._apply,
-                           self._sync is not None, version=lambda: self._version, context=self._diverged)  # fmt: skip
+        return OuterUpdate(self)
 
     def report(self, residuals: Mapping[str, Residual] | None = None) -> Report:
         """Diagnostics per block and level; changes nothing.
@@ -294,9 +314,9 @@ class HierarchicalALM(WrappedOptimizer):
                 check_values(problem.blocks[name], rows)
                 figures[name] = self._method.evaluate(view, self._state, name, rows).stats
         priorities = {n: b.priority for n, b in problem.blocks.items()}
-        return build(problem.levels, priorities, self._penalties.values, figures, self._tables.norm,
-                     self._method.decisions(view, self._state), self.feasibility_tol, self.outer_iteration, source,
-                     type(self).__name__)  # fmt: skip
+        decisions, info = self._method.decisions(view, self._state), self._method.info(view, self._state)
+        return build(problem.levels, priorities, self._penalties.values, figures, self._tables.norm, decisions,
+                     self._tol, self.outer_iteration, source, type(self).__name__, info)  # fmt: skip
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:  # type: ignore[override]
@@ -308,18 +328,10 @@ class HierarchicalALM(WrappedOptimizer):
         """
         for pre_hook in self._optimizer_state_dict_pre_hooks.values():
             pre_hook(self)
-        now, outer, method = self._now(), self._outer, self._method
-        state_dict = {
-            "format_version": FORMAT_VERSION,
-            **now.writer().entries(),
-            "outer_iteration": outer.iteration,
-            "optimizer": self.optimizer.state_dict(),
-            "blocks": now.records(outer.iteration, now.view.schedules()),
-            "multipliers": self._tables.dump("multipliers"),
-            **dump_outer(outer),
-        }
-        if method.key is not None:
-            state_dict[method.key] = {**method.dump(self._state), **{k: self._tables.dump(k) for k in method.tables}}
+        now, outer = self._now(), self._outer
+        blocks = now.records(outer.iteration, now.view.schedules())
+        state_dict = checkpoint.write(now.writer(), outer, self.optimizer.state_dict(), blocks, self._tables,
+                                      self._method, self._state)  # fmt: skip
         for post_hook in self._optimizer_state_dict_post_hooks.values():
             state_dict = post_hook(self, state_dict) or state_dict
         return state_dict
@@ -330,10 +342,54 @@ class HierarchicalALM(WrappedOptimizer):
         Refused, with a message naming the difference: another class (a StagedALM's state into a HierarchicalALM),
         other block names, levels (swapped or merged), cones or sets, reductions, shapes or penalty at the saved
         outer iteration; multipliers that are not finite or not in :math:`-\mathcal K^\circ`. Format 1 still
-        loads. Load pre and post hooks run as on a torch optimizer.
+        loads. Load pre and post hooks run as on a torch optimizer. The two phases: :meth:`prepare_load`, then its
+        ``apply()``.
         """
-        self._apply(self._plan_load(state_dict))
-        self._loaded()
+        warn(self.prepare_load(state_dict).apply())
+
+    def prepare_load(self, state_dict: Mapping[str, Any]) -> PreparedLoad:
+        """Phase one of :meth:`load_state_dict`: the load pre-hooks, then every check of the state dict
+        (:func:`lexalm.plan.load`); nothing written. Phase two is the result's
+        :meth:`~lexalm.update.PreparedLoad.apply`: the writes, then the post-hooks (:class:`lexalm.Batch` prepares
+        every problem's load before it applies any).
+        """
+        for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
+            state_dict = pre_hook(self, state_dict) or state_dict
+        return PreparedLoad(self, plans.load(self._now(), state_dict))
+
+    # ------------------------------------------------------------------ the host side (lexalm.update.Host)
+    # What an OuterUpdate, a PreparedUpdate and a PreparedLoad call, not a training loop: they read and plan,
+    # host_write alone writes (through _apply).
+    @property
+    def host_version(self) -> int:
+        """What identifies the state: it changes with every committed update and every load."""
+        return self._version
+
+    @property
+    def host_defers_dense(self) -> bool:
+        """Whether a dense residual at an update waits for its average over the process group's ranks."""
+        return self._sync is not None
+
+    def host_parse(self, residuals: Mapping[str, Residual]) -> dict[str, Rows]:
+        """An update's chunk parsed into rows (some blocks may be missing); the values are not checked."""
+        return self._parse(residuals, require_all=False)
+
+    def host_evaluate(self, name: str, rows: Rows) -> ChunkResult:
+        """The method's evaluation of a chunk's rows of ``name`` (:func:`lexalm.plan.evaluate`); nothing written."""
+        return plans.evaluate(self._now(), name, rows)
+
+    def host_plan(self, chunks: Chunks) -> plans.Plan:
+        """Every check of an update's staged chunks, into its plan (:func:`lexalm.plan.update`); nothing written."""
+        return plans.update(self._now(), chunks)
+
+    def host_write(self, plan: plans.Plan) -> list[Note]:
+        """Write a checked plan (:meth:`_apply`); returns the warnings to give."""
+        return self._apply(plan)
+
+    def host_loaded(self) -> None:
+        """The load post-hooks, once a load is written."""
+        for post_hook in self._optimizer_load_state_dict_post_hooks.values():
+            post_hook(self)
 
     # ------------------------------------------------------------------ the one writer
     def _apply(self, plan: plans.Plan) -> list[Note]:
@@ -369,16 +425,11 @@ class HierarchicalALM(WrappedOptimizer):
                 self._gradient = None
         return list(plan.notes)
 
-    def _loaded(self) -> None:
-        """The load post-hooks, once a load is written."""
-        for post_hook in self._optimizer_load_state_dict_post_hooks.values():
-            post_hook(self)
-
     # ------------------------------------------------------------------ reading
     def _view(self) -> View:
         """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""
         return View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
-                    self.feasibility_tol, self._device, self._parameters)  # fmt: skip
+                    self._tol, self._device, self._parameters)  # fmt: skip
 
     def _now(self) -> plans.Now:
         """The ALM as it stands, read-only: what plans are made from."""
@@ -391,15 +442,9 @@ class HierarchicalALM(WrappedOptimizer):
     def _parse(self, residuals: Mapping[str, Residual], require_all: bool = True) -> dict[str, Rows]:
         return self._problem.parse(residuals, self._tables.shapes(), self._device, require_all)
 
-    def _diverged(self) -> str:
-        """What a non-finite residual at an update says besides: where the run is, and the likely cause."""
+    def host_diverged(self) -> str:
+        """What a non-finite residual at an update says besides: where the run is, and the likely cause (host side)."""
         penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in self._penalties.values.items())
         return (f"at the update after outer iteration i={self.outer_iteration}, with the penalties {penalties} in "
                 "force: an inner loop that diverged (a step too long for the penalties) gives non-finite residuals; "
                 "try a smaller learning rate")  # fmt: skip
-
-    def _plan_load(self, state_dict: Mapping[str, Any]) -> plans.Plan:
-        """The load's pre-hooks, then every check of the state dict (:func:`lexalm.plan.load`); nothing written."""
-        for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
-            state_dict = pre_hook(self, state_dict) or state_dict
-        return plans.load(self._now(), state_dict)

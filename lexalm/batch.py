@@ -47,6 +47,7 @@ from ._checks import caller_level
 from .alm import HierarchicalALM
 from .report import Report
 from .status import Status
+from .update import Note, OuterUpdate, PreparedLoad, PreparedUpdate
 
 __all__ = ["Batch", "BatchReport", "BatchUpdate"]
 
@@ -234,7 +235,7 @@ class Batch:
         start another). Warnings come once every problem is written, each once, naming the problems that give it
         ("... (problems 0-2 of the batch)"); a :class:`~lexalm.ScheduleWarning` comes with the checks.
         """
-        return BatchUpdate([alm.outer_update() for alm in self._alms], self._split, self._names)
+        return BatchUpdate([alm.outer_update() for alm in self._alms], self._names)
 
     def report(self, residuals: Mapping[str, Any] | None = None) -> BatchReport:
         """Each problem's :meth:`~lexalm.HierarchicalALM.report` (``residuals`` split as in :meth:`lagrangian`)."""
@@ -247,8 +248,9 @@ class Batch:
         return {"problems": [alm.state_dict() for alm in self._alms]}
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        """Restore every problem's state: each problem's load pre-hooks and checks first, then every problem's
-        writes and post-hooks. A state dict of another batch size, or one that a pre-hook or a problem's checks
+        """Restore every problem's state in two phases: each problem's load pre-hooks and checks first
+        (:meth:`~lexalm.HierarchicalALM.prepare_load`), then every problem's writes and post-hooks (its ``apply()``).
+        A state dict of another batch size, or one that a pre-hook or a problem's checks
         refuse (the error names the problem), leaves every problem as it was."""
         saved = state_dict.get("problems") if isinstance(state_dict, Mapping) else None
         if not isinstance(saved, Sequence) or isinstance(saved, (str, bytes)):
@@ -256,11 +258,8 @@ class Batch:
             raise ValueError(f"not a Batch state dict ({{'problems': [one per problem]}}): got {what}")
         if len(saved) != len(self):
             raise ValueError(f"the state dict is of a Batch of {len(saved)} problems; this one has {len(self)}")
-        pairs = zip(self._alms, saved, strict=True)
-        plans = [_named(g, partial(alm._plan_load, state)) for g, (alm, state) in enumerate(pairs)]
-        for g, (alm, plan) in enumerate(zip(self._alms, plans, strict=True)):
-            _named(g, partial(alm._apply, plan))
-            alm._loaded()
+        pairs = enumerate(zip(self._alms, saved, strict=True))
+        _apply_all([_named(g, partial(alm.prepare_load, state)) for g, (alm, state) in pairs])
 
     # ------------------------------------------------------------------ routing
     def _split_objectives(self, objectives: Tensor | Sequence[Tensor]) -> list[Tensor]:
@@ -275,40 +274,24 @@ class Batch:
             raise ValueError(f"objectives: need one loss per problem ({n}), got {len(objectives)}")
         return objectives
 
-    def _split(self, residuals: Mapping[str, Any], every: bool = True) -> list[dict[str, Any]]:
-        """Problem ``g``'s residuals: row ``g`` of each batched tensor, entry ``g`` of each list (of every block, or
-        with ``every=False`` of some)."""
-        if not isinstance(residuals, Mapping):
-            raise TypeError(f"residuals must be a mapping of block name to residual, got {type(residuals).__name__}")
-        unknown = sorted(set(residuals) - self._names)
-        missing = sorted(self._names - set(residuals)) if every else []
-        if unknown or missing:
-            raise KeyError(f"the batch's residuals: unknown block(s) {unknown}, missing block(s) {missing}; the "
-                           f"blocks are {sorted(self._names)}")  # fmt: skip
-        n, parts = len(self), [{} for _ in self._alms]
-        for name, r in residuals.items():
-            if isinstance(r, Tensor):
-                if r.ndim == 0 or r.shape[0] != n:
-                    raise ValueError(f"block {name!r}: a batched residual's leading dim is the problem (want {n}), "
-                                     f"got shape {tuple(r.shape)}")  # fmt: skip
-                rows: Sequence[Any] = r.unbind(0)
-            elif isinstance(r, list) and len(r) == n:
-                rows = r
-            else:
-                got = f"a list of {len(r)}" if isinstance(r, list) else f"a {type(r).__name__}"
-                hint = " (one problem's (values, index) pair goes in a list of one per problem)" * isinstance(r, tuple)
-                raise ValueError(f"block {name!r}: give a tensor of leading dim {n} or a list of {n} residuals, "
-                                 f"got {got}{hint}")  # fmt: skip
-            for part, row in zip(parts, rows, strict=True):
-                part[name] = row
-        return parts
+    def _split(self, residuals: Mapping[str, Any]) -> list[dict[str, Any]]:
+        """Problem ``g``'s residuals of every block (:func:`_per_problem`)."""
+        return _per_problem(residuals, len(self), self._names)
 
 
 class BatchUpdate:
-    """A chunked outer update of every problem of a :class:`Batch` (see :meth:`Batch.outer_update`)."""
+    """A chunked outer update of every problem of a :class:`Batch` (see :meth:`Batch.outer_update`).
 
-    def __init__(self, updates: Sequence[Any], split: Callable[..., list[dict[str, Any]]], names: set[str]) -> None:
-        self._updates, self._split, self._names = list(updates), split, names
+    Two phases at :meth:`commit`: every problem's :meth:`OuterUpdate.prepare <lexalm.OuterUpdate.prepare>` (every
+    check, nothing written), then every problem's :meth:`PreparedUpdate.apply <lexalm.update.PreparedUpdate.apply>`.
+
+    Args:
+        updates: Each problem's outer update, in the batch's order.
+        names: The problems' block names.
+    """
+
+    def __init__(self, updates: Sequence[OuterUpdate], names: set[str]) -> None:
+        self._updates, self._names = list(updates), names
         self._given: set[str] = set()
         self._open = True
         self._broken = False  # a chunk was staged for some problems only: the update can never commit
@@ -319,7 +302,7 @@ class BatchUpdate:
         (the problems before it staged the chunk), and leaving the ``with`` block then raises: nothing is written."""
         if not self._open:
             raise RuntimeError("this batch outer update is closed; start another with batch.outer_update()")
-        parts = self._split(residuals, every=False)
+        parts = _per_problem(residuals, len(self._updates), self._names, every=False)
         for g, (update, part) in enumerate(zip(self._updates, parts, strict=True)):
             try:
                 _named(g, partial(update.add, part))
@@ -337,14 +320,7 @@ class BatchUpdate:
         missing = sorted(self._names - self._given)
         if missing:
             raise KeyError(f"the batch's outer update: block(s) {missing} never given; nothing was written")
-        writes = [_named(g, update.prepare) for g, update in enumerate(self._updates)]
-        said: dict[tuple[str, type[Warning]], list[int]] = {}  # each warning once, with the problems that give it
-        for g, write in enumerate(writes):
-            for note in _named(g, write):
-                said.setdefault(note, []).append(g)
-        for (message, category), problems in said.items():
-            which = f"problem {problems[0]}" if len(problems) == 1 else f"problems {_ranges(problems)}"
-            warnings.warn(f"{message} ({which} of the batch)", category, stacklevel=caller_level())
+        _apply_all([_named(g, update.prepare) for g, update in enumerate(self._updates)])
 
     def __enter__(self) -> BatchUpdate:
         return self
@@ -356,6 +332,18 @@ class BatchUpdate:
         if exc_type is None and self._broken:
             raise RuntimeError("this batch outer update was closed by a chunk that a problem refused after others had "
                                "staged it; nothing was written: start another")  # fmt: skip
+
+
+def _apply_all(prepared: Sequence[PreparedUpdate | PreparedLoad]) -> None:
+    """Phase two of a batch's update or load: apply every problem's prepared change (an error names the problem),
+    then give each distinct warning once, naming the problems that give it."""
+    said: dict[Note, list[int]] = {}
+    for g, change in enumerate(prepared):
+        for note in _named(g, change.apply):
+            said.setdefault(note, []).append(g)
+    for (message, category), problems in said.items():
+        which = f"problem {problems[0]}" if len(problems) == 1 else f"problems {_ranges(problems)}"
+        warnings.warn(f"{message} ({which} of the batch)", category, stacklevel=caller_level())
 
 
 def _one_name(names: Iterable[str]) -> str:
@@ -388,3 +376,32 @@ def _named(g: int, call: Callable[[], Any]) -> Any:
             raise err from None
         named._lexalm_problem = True  # type: ignore[attr-defined]
         raise named from err
+
+
+def _per_problem(residuals: Mapping[str, Any], n: int, names: set[str], every: bool = True) -> list[dict[str, Any]]:
+    """Each of ``n`` problems' residuals: row ``g`` of each batched tensor, entry ``g`` of each list (of every block
+    of ``names``, or with ``every=False`` of some)."""
+    if not isinstance(residuals, Mapping):
+        raise TypeError(f"residuals must be a mapping of block name to residual, got {type(residuals).__name__}")
+    unknown = sorted(set(residuals) - names)
+    missing = sorted(names - set(residuals)) if every else []
+    if unknown or missing:
+        raise KeyError(f"the batch's residuals: unknown block(s) {unknown}, missing block(s) {missing}; the "
+                       f"blocks are {sorted(names)}")  # fmt: skip
+    parts: list[dict[str, Any]] = [{} for _ in range(n)]
+    for name, r in residuals.items():
+        if isinstance(r, Tensor):
+            if r.ndim == 0 or r.shape[0] != n:
+                raise ValueError(f"block {name!r}: a batched residual's leading dim is the problem (want {n}), "
+                                 f"got shape {tuple(r.shape)}")  # fmt: skip
+            rows: Sequence[Any] = r.unbind(0)
+        elif isinstance(r, list) and len(r) == n:
+            rows = r
+        else:
+            got = f"a list of {len(r)}" if isinstance(r, list) else f"a {type(r).__name__}"
+            hint = " (one problem's (values, index) pair goes in a list of one per problem)" * isinstance(r, tuple)
+            raise ValueError(f"block {name!r}: give a tensor of leading dim {n} or a list of {n} residuals, "
+                             f"got {got}{hint}")  # fmt: skip
+        for part, row in zip(parts, rows, strict=True):
+            part[name] = row
+    return parts

@@ -1,39 +1,54 @@
-"""What a checkpoint of a :class:`~lexalm.HierarchicalALM` says about its problem, and what must match to load it.
+"""Both directions of a checkpoint of a :class:`~lexalm.HierarchicalALM`: what a state dict holds, and what must
+match to load it.
 
-A state dict (format 2) carries, beside the tables, a record of every block: its
-level (which blocks share one, in which order; not the priority numbers, of which
-only the order matters), cone or set (type and parameters), reduction, shape (once
-known) and penalty at the saved outer iteration, and the class that wrote it. Loading compares the
-records with the loading ALM's and refuses any difference, naming it: multipliers
-are only meaningful for the problem they were computed on (another cone flips their
-sign, another level order or reduction changes their scale, another schedule
-changes the next inner loop). The dtype may differ (the tables are cast, as
-:meth:`torch.optim.Optimizer.load_state_dict` casts state). Format 1 (lexalm 0.1.0:
-names, shapes and priorities only) is read too, and checked as far as it can be.
+A state dict (format 3, :func:`write`) carries the base optimizer's state, the multipliers, the outer state, and a
+record of every block: its level (which blocks share one, in which order; not the priority numbers, of which only
+the order matters), cone or set (type and parameters), reduction, shape (once known) and penalty at the saved outer
+iteration, and who wrote it (the ALM's class, its method's name, the base optimizer's class). The method's part is
+three entries: ``method_state``, its state record as :mod:`lexalm.records` writes it (``None``: it keeps none);
+``method_settings``, its settings (``None``: it has none); ``method_tables``, its per-row tables by kind and block.
+
+Loading (:func:`read`, then :func:`read_method`) compares the records with the loading ALM's and refuses any
+difference, naming it: multipliers are only meaningful for the problem they were computed on (another cone flips
+their sign, another level order or reduction changes their scale, another schedule changes the next inner loop),
+and a method's state only under the settings it was gathered with. The dtype may differ (the tables are cast, as
+:meth:`torch.optim.Optimizer.load_state_dict` casts state). Older formats are read through :func:`upgrade`: format
+2 (the method's state in an entry of its own layout, ``"stages"`` or ``"shift_aware"``) and format 1
+(lexalm 0.1.0: names, shapes and priorities only, checked as far as it can be).
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from collections.abc import Callable, Mapping
-from typing import Any, NamedTuple
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 from torch import Tensor
 
-from ._checks import nonnegative_int
+from . import records
+from ._checks import caller_level, nonnegative_int
 from .block import ConstraintBlock
 from .cones import ConvexSet
 from .report import RowStats
+from .residuals import table_shape
 from .state import OuterState
 from .status import VERDICTS, Point
+from .tables import Tables, Write
 from .weights import table_rows
+
+if TYPE_CHECKING:
+    from .method import Method, View
 
 __all__ = [
     "FORMAT_VERSION",
+    "Loading",
     "Writer",
     "block_record",
+    "caps_setting",
     "check_optimizer_groups",
     "cone_record",
     "dump_history",
@@ -44,10 +59,12 @@ __all__ = [
     "load_verdicts",
     "mismatches",
     "read",
+    "read_method",
     "upgrade",
+    "write",
 ]
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 
 def cone_record(cone: ConvexSet) -> dict[str, Any]:
@@ -148,12 +165,22 @@ def _norms(figures: object) -> object:
 
 
 def upgrade(state_dict: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """A format-1 state dict in format 2, its missing records taken from ``ours`` (all but names, shapes, levels).
+    """A state dict of an older format in format 3 (one of format 3: a shallow copy); writes nothing.
 
-    Format 1 recorded per block only its shape and priority: the levels are derived from the priorities' order,
-    the rest cannot be checked. It was written by HierarchicalALM, or by StagedALM when it has a ``stages`` entry.
+    Format 1 recorded per block only its shape and priority: the levels are derived from the priorities' order, the
+    rest is taken from ``ours`` (this ALM's records) and cannot be checked. Format 2 kept the method's state in an
+    entry of its own (:func:`_from_v2`).
     """
     state = dict(state_dict)
+    if state.get("format_version") == 1:
+        state = _from_v1(state, ours)
+    if state.get("format_version") == 2:
+        state = _from_v2(state)
+    return state
+
+
+def _from_v1(state: dict[str, Any], ours: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Format 1 in format 2 (written by HierarchicalALM, or by StagedALM when it has a ``stages`` entry)."""
     blocks = state.get("blocks")
     if not isinstance(blocks, Mapping) or not all(isinstance(r, Mapping) and "priority" in r for r in blocks.values()):
         raise ValueError("state dict (format 1) has no valid 'blocks' entry")
@@ -166,8 +193,77 @@ def upgrade(state_dict: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]
         n: {"figures": _norms(s), "rows": r} for n, (s, r) in dict(state.get("last_update", {})).items()
     }
     state["method"] = "StagedALM" if "stages" in state else "HierarchicalALM"
-    state["format_version"] = FORMAT_VERSION
+    state["format_version"] = 2
     return state
+
+
+OLD_ENTRIES = {"Stages": "stages", "ShiftAware": "shift_aware"}
+"""Format 2's entry of each method with a state (the paper's had none)."""
+TABLE_KINDS = ("shifts", "estimates")  # the tables format 2 kept in those entries
+
+
+def _from_v2(state: dict[str, Any]) -> dict[str, Any]:
+    """Format 2 in format 3: the method's entry (``"stages"``: StagedState's fields, its evidence apart;
+    ``"shift_aware"``: ShiftState's, its ``"stages"`` so) split into its state in :mod:`lexalm.records`' layout, its
+    settings (none before lexalm 0.4) and its tables. What older entries lack takes the value a new stage starts with
+    (no evidence before lexalm 0.2, no confirmed rows before 0.2.1, no window before 0.3, no pin, no boost);
+    what is malformed is passed on for the records' reader to name. An entry missing is left missing (the
+    reader refuses it)."""
+    algorithm = state.get("algorithm", "Stages" if state.get("method") == "StagedALM" else "IALM")
+    key = OLD_ENTRIES.get(algorithm)
+    out = {k: v for k, v in state.items() if k not in OLD_ENTRIES.values()}
+    out["format_version"] = FORMAT_VERSION
+    if key is None:
+        return {**out, "method_state": None, "method_settings": None, "method_tables": {}}
+    entry = state.get(key)
+    if not isinstance(entry, Mapping) or (key == "stages" and not {"stage", "stage_ends"} <= set(entry)):
+        return out
+    settings = entry.get("settings")
+    if isinstance(settings, Mapping) and "max_stage_iterations" in settings:
+        settings = {**settings, "max_stage_iterations": caps_setting(settings["max_stage_iterations"])}
+    if key == "stages":
+        saved: object = _staged_v2(entry)
+    else:
+        inner = entry.get("stages")
+        saved = {"stages": _staged_v2(inner) if isinstance(inner, Mapping) else inner,
+                 **{k: entry.get(k) for k in ("exact", "phase", "elastic", "hold", "start", "freezes")}}  # fmt: skip
+    tables = {kind: entry[kind] for kind in TABLE_KINDS if kind in entry}
+    return {**out, "method_state": saved, "method_settings": settings, "method_tables": tables}
+
+
+def _staged_v2(entry: Mapping[str, Any]) -> dict[str, Any]:
+    """A format-2 stage entry as :class:`~lexalm.methods.stage_state.StagedState`'s record."""
+    ev = entry.get("evidence", {})
+    progress = ev if not isinstance(ev, Mapping) else {
+        "seen": ev.get("seen", {}), "confirmed": ev.get("confirmed", {}), "grad": ev.get("grad"),
+        "grad_max": ev.get("grad_max", 0.0), "last_change": ev.get("last_change", math.inf),
+        "warned": ev.get("warned", []), "window": entry.get("window", []),
+        "missing": ev.get("missing", math.inf)}  # fmt: skip
+    pin = entry.get("pin")
+    if isinstance(pin, Mapping):
+        pin = {"combination": pin.get("combination"), "scale": pin.get("scale"), "params": pin.get("params"),
+               "moved": pin.get("moved"), "frozen": pin.get("frozen", False), "rises": pin.get("rises", 0)}  # fmt: skip
+    capped = _int_keys(entry.get("capped", {}))
+    if isinstance(capped, dict):
+        capped = {k: {"change": v[0], "gradient_ratio": v[1]} if isinstance(v, (list, tuple)) and len(v) == 2 else v
+                  for k, v in capped.items()}  # fmt: skip
+    return {"stage": entry.get("stage"), "ends": entry.get("stage_ends"), "progress": progress, "capped": capped,
+            "calm": _int_keys(entry.get("calm", {})), "pin": pin, "boost": entry.get("boost", 1.0)}  # fmt: skip
+
+
+def _int_keys(saved: object) -> object:
+    """Format 2's level numbers written as strings, as ints (anything else as it is)."""
+    if not isinstance(saved, Mapping):
+        return saved
+    return {int(k) if isinstance(k, str) and k.lstrip("-").isdigit() else k: v for k, v in saved.items()}
+
+
+def caps_setting(caps: object) -> object:
+    """How settings record per-level caps (``max_stage_iterations``): a list as a list, one value where every level
+    has the same (so that 9 and ``[9, 9]`` on two levels record alike)."""
+    if isinstance(caps, (list, tuple)):
+        return caps[0] if caps and all(c == caps[0] and type(c) is type(caps[0]) for c in caps) else list(caps)
+    return caps
 
 
 def dump_history(points: tuple[Point, ...]) -> Tensor:
@@ -273,10 +369,10 @@ class Writer(NamedTuple):
 
 
 def read(
-    state_dict: object, writer: Writer, records: Callable[[int], Mapping[str, Mapping[str, Any]]]
+    state_dict: object, writer: Writer, blocks: Callable[[int], Mapping[str, Mapping[str, Any]]]
 ) -> tuple[int, dict[str, Any]]:
     """A state dict's outer iteration and its body in the current format, checked against the ALM that loads it
-    (``writer``) and its block records at that iteration (``records(i)``); writes nothing.
+    (``writer``) and its block records at that iteration (``blocks(i)``); writes nothing.
 
     Raises:
         ValueError: not a state dict of this class, method or base optimizer, an unknown format, a malformed
@@ -288,14 +384,14 @@ def read(
     if state_dict.get("method", cls) != cls:
         raise ValueError(f"the state dict was written by a {state_dict['method']}; this is a {cls}")
     version = state_dict["format_version"]
-    if version not in (1, FORMAT_VERSION):
-        raise ValueError(f"state dict format version {version!r}; this lexalm reads versions 1 and {FORMAT_VERSION}")
+    if isinstance(version, bool) or version not in range(1, FORMAT_VERSION + 1):
+        raise ValueError(f"state dict format version {version!r}; this lexalm reads versions 1 to {FORMAT_VERSION}")
     try:
         i = nonnegative_int(state_dict.get("outer_iteration"), "state dict outer_iteration")
     except TypeError as err:
         raise ValueError(str(err)) from None
-    ours = records(i)
-    state = upgrade(state_dict, ours) if version == 1 else dict(state_dict)
+    ours = blocks(i)
+    state = upgrade(state_dict, ours)
     lacks = {"method", "optimizer", "blocks", "multipliers", "last_update"} - set(state)
     if lacks:
         raise ValueError(f"state dict lacks {sorted(lacks)}")
@@ -334,3 +430,104 @@ def load_outer(
     figures = load_figures(state["last_update"], blocks, shapes, device)
     return OuterState(i, figures, load_history(state.get("history"), levels, i), load_verdicts(state.get("verdicts"),
                                                                                                  levels))  # fmt: skip
+
+
+def write(
+    writer: Writer,
+    outer: OuterState,
+    optimizer: Mapping[str, Any],
+    blocks: Mapping[str, Mapping[str, Any]],
+    tables: Tables,
+    method: Method[Any],
+    state: Any,
+) -> dict[str, Any]:
+    """A state dict (format 3, see the module text): who wrote it, the outer counter, the base optimizer's state
+    (``optimizer``), the block records (``blocks``), the multipliers, the outer state, and the method's state,
+    settings and tables."""
+    settings = method.settings()
+    return {
+        "format_version": FORMAT_VERSION,
+        **writer.entries(),
+        "outer_iteration": outer.iteration,
+        "optimizer": optimizer,
+        "blocks": blocks,
+        "multipliers": tables.dump("multipliers"),
+        **dump_outer(outer),
+        "method_state": records.dump(state),
+        "method_settings": None if settings is None else records.dump(dict(settings)),
+        "method_tables": {kind: tables.dump(kind) for kind in method.tables},
+    }
+
+
+@dataclass(frozen=True)
+class Loading:
+    """What a method's saved state is read against: the context of :func:`lexalm.records.load` (tensors go to
+    ``device``, per-block tables to their block's dtype, parameter copies beside ``parameters``), which a record's
+    ``validate`` reads.
+
+    Attributes:
+        view: The loading ALM's view, its outer state the state dict's (:class:`~lexalm.method.View`).
+        method: The loading ALM's method.
+        shapes: The state dict's multipliers' shapes by block (``None``: not allocated), as checked.
+        device: Where the tables live.
+        dtypes: Each block's dtype.
+        parameters: The base optimizer's parameters, in order.
+    """
+
+    view: View
+    method: Method[Any]
+    shapes: Mapping[str, tuple[int, ...] | None]
+    device: torch.device
+    dtypes: Mapping[str, torch.dtype]
+    parameters: tuple[Tensor, ...]
+
+    @classmethod
+    def of(cls, view: View, method: Method[Any], shapes: Mapping[str, tuple[int, ...] | None]) -> Loading:
+        dtypes = {n: b.dtype for n, b in view.problem.blocks.items()}
+        return cls(view, method, dict(shapes), view.device, dtypes, tuple(view.parameters()))
+
+    def table(self, name: str) -> tuple[int, ...] | None:
+        """The internal shape (rows first) of block ``name``'s tables in the state dict (``None``: it has none)."""
+        shape = self.shapes.get(name)
+        return None if shape is None else table_shape(self.view.problem.blocks[name], shape)
+
+
+def read_method(
+    state: Mapping[str, Any], context: Loading, record: type, tables: Tables, cls: str
+) -> tuple[Any, list[Write]]:
+    """The method's state (a ``record``, as :mod:`lexalm.records` reads it) and its tables' loads, from a state dict
+    in format 3 (``cls``: the loading ALM's class); writes nothing.
+
+    Raises:
+        ValueError: no complete method entry, other settings (each difference named), or a state or table that is
+            malformed (its path named).
+    """
+    method, kinds = context.method, state.get("method_tables")
+    if "method_state" not in state or not isinstance(kinds, Mapping) or not set(method.tables) <= set(kinds):
+        raise ValueError(f"not a {cls} state dict (no complete method entry: 'method_state', and 'method_tables' "
+                         f"with {list(method.tables)})")  # fmt: skip
+    check_settings(method, state.get("method_settings"), cls)
+    loaded = records.load(record, state["method_state"], "state dict method_state", context)
+    checked = [(kind, tables.check(kind, kinds[kind])) for kind in method.tables]
+    return loaded, [Write.load(kind, n, c) for kind, table in checked for n, c in table.items()]
+
+
+def check_settings(method: Method[Any], saved: object, cls: str) -> None:
+    """A state dict's settings against the method's: a difference is refused, naming each; none recorded (a state
+    dict of lexalm before 0.4) is said, since it cannot be checked."""
+    settings = method.settings()
+    if settings is None:
+        return
+    ours = records.dump(dict(settings))
+    if saved is None:
+        warnings.warn(f"the {cls} state dict records no settings (written by an older lexalm): it continues under "
+                      f"this {cls}'s settings, which cannot be checked against those it ran with", UserWarning,
+                      stacklevel=caller_level())  # fmt: skip
+        return
+    if not isinstance(saved, Mapping) or set(saved) != set(ours):
+        raise ValueError(f"state dict method_settings must give {sorted(ours)}, got {saved!r:.120}")
+    differ = [f"{k} {saved[k]!r} there, {v!r} here" for k, v in ours.items()
+              if isinstance(saved[k], Tensor) or saved[k] != v]  # fmt: skip
+    if differ:
+        raise ValueError(f"the state dict's {cls} ({method.name}) ran with other settings: " + "; ".join(differ)
+                         + f" (its state was gathered under them; build the {cls} with the same)")  # fmt: skip

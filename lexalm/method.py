@@ -13,9 +13,15 @@ the ALM when a plan is applied (:mod:`lexalm.plan`). The verbs, in the order of 
   leaves them), and the warnings to give once it is written;
 - :meth:`~Method.in_force`: the penalties the Lagrangian and the next update use, from the
   schedules' (which checkpoints record);
-- :meth:`~Method.decisions`: each level's status and limits for the report;
-- :meth:`~Method.dump` / :meth:`~Method.check_saved`: its part of a state dict (its tables are the
-  store's to dump and check), checked on load before anything is written.
+- :meth:`~Method.decisions` and :meth:`~Method.info`: each level's status and limits, and where the method
+  stands, for the report.
+
+A method has no checkpoint code: its state is a record that :mod:`lexalm.records` writes and reads back (its
+types checked, its ``validate`` run), its :meth:`~Method.settings` are compared on a load, and its tables are the
+store's (:mod:`lexalm.checkpoint`). Five members are required (``name``, :meth:`~Method.initial`,
+:meth:`~Method.term`, :meth:`~Method.evaluate`, :meth:`~Method.advance`); the rest have their defaults in
+:class:`Method` (the paper's: the schedules' penalties, the objective as it is, the status rule of the levels'
+histories, no tables, no settings).
 
 The methods themselves live in :mod:`lexalm.methods`; :class:`~lexalm.methods.ialm.IALM` is the paper's method
 (Algorithm 1, no state of its own).
@@ -23,9 +29,10 @@ The methods themselves live in :mod:`lexalm.methods`; :class:`~lexalm.methods.ia
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Generic, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import torch
 from torch import Tensor
@@ -33,9 +40,13 @@ from torch import Tensor
 from .problem import Problem, Settled
 from .residuals import Rows
 from .schedules import Schedule
-from .state import Decision, OuterState, Penalties
+from .state import OuterState, Penalties
+from .status import Decision, history_decisions
 from .tables import TablesView, Write
 from .update import ChunkResult, Note
+
+if TYPE_CHECKING:
+    from .report import MethodInfo
 
 __all__ = ["IALM", "Advance", "Method", "View"]  # IALM: its old path (lexalm.methods.ialm)
 
@@ -81,56 +92,65 @@ class Advance(Generic[S]):
     notes: tuple[Note, ...] = ()
 
 
-class Method(Protocol[S]):
-    """An ALM's algorithm (see the module text). ``name``: what state dicts record of it (a state dict of another
-    method is refused); ``key``: the state-dict entry its state goes in (``None``: it has none); ``tables``: the
-    kinds of per-row table it owns (the store dumps, checks and moves them); ``observes_steps``: the ALM keeps the
-    squared gradient norm of each step for :meth:`advance`; ``schedules``: whether its penalties follow the blocks'
-    schedules (then ``check_schedules`` checks them)."""
+class Method(ABC, Generic[S]):
+    """An ALM's algorithm (see the module text): subclass it, give ``name`` and the four abstract verbs; the other
+    members default to the paper's method's.
+
+    Attributes:
+        name: What state dicts record of it (a state dict of another method is refused).
+        tables: The kinds of per-row table it owns (the store allocates, dumps, checks and moves them); default none.
+        observes_steps: Whether the ALM keeps the squared gradient norm of each step for :meth:`advance`; default no.
+        schedules: Whether its penalties follow the blocks' schedules (then ``check_schedules`` checks them);
+            default yes.
+    """
 
     name: str
-    schedules: bool
-    key: str | None
-    tables: tuple[str, ...]
-    observes_steps: bool
+    tables: tuple[str, ...] = ()
+    observes_steps: bool = False
+    schedules: bool = True
 
+    @abstractmethod
     def initial(self, problem: Problem) -> S:
-        """The state of a new run (raises ``ValueError`` on settings that do not fit the problem)."""
-        ...
+        """The state of a new run: a frozen record (:mod:`lexalm.records`), or ``None`` (raises ``ValueError`` on
+        settings that do not fit the problem)."""
 
-    def in_force(self, view: View, state: S, penalties: Mapping[str, float]) -> dict[str, float]:
-        """The penalties in use, from the schedules' ``penalties`` (``view.settled``: the weights they come with)."""
-        ...
-
-    def objective_term(self, view: View, state: S, objective: Tensor) -> Tensor: ...
-
+    @abstractmethod
     def term(self, view: View, state: S, name: str, rows: Rows) -> Tensor:
         """A block's part of the Lagrangian over ``rows``, as the functional core reduces it (the ALM scales it)."""
-        ...
 
+    @abstractmethod
     def evaluate(self, view: View, state: S, name: str, rows: Rows) -> ChunkResult:
         """The new multipliers of ``rows`` and their figures; pure (the report calls it too)."""
-        ...
 
+    @abstractmethod
     def advance(
         self, view: View, state: S, results: Mapping[str, list[ChunkResult]], gradient: Tensor | None
     ) -> Advance[S]:
         """After an update's chunks (``gradient``: the squared gradient norm at the last :meth:`step` since the last
         update, if ``observes_steps`` and a step ran)."""
-        ...
 
-    def decisions(self, view: View, state: S) -> list[Decision]: ...
+    def objective_term(self, view: View, state: S, objective: Tensor) -> Tensor:
+        """The objective's part of the Lagrangian (default: the objective)."""
+        return objective
 
-    def dump(self, state: S) -> dict[str, Any]:
-        """Its part of a state dict (beside its tables, which the ALM adds under the same key)."""
-        ...
+    def in_force(self, view: View, state: S, penalties: Mapping[str, float]) -> dict[str, float]:
+        """The penalties in use, from the schedules' ``penalties`` (``view.settled``: the weights they come with;
+        default: the schedules')."""
+        return dict(penalties)
 
-    def check_saved(self, view: View, saved: Mapping[str, Any], state_dict: Mapping[str, Any]) -> S:
-        """The state a state dict's entry holds, checked (``state_dict``: the whole, checked as far as the ALM's
-        part goes); raises ``ValueError`` naming what is wrong, writes nothing."""
-        ...
+    def decisions(self, view: View, state: S) -> list[Decision]:
+        """Each level's status and limits (default: the status rule of the levels' histories,
+        :func:`lexalm.status.history_decisions`)."""
+        return history_decisions(view.outer, view.problem.levels, view.feasibility_tol)
 
-    def to(self, state: S, device: torch.device) -> S: ...
+    def info(self, view: View, state: S) -> MethodInfo | None:
+        """Where the method stands, for the report (default: nothing beyond the statuses)."""
+        return None
+
+    def settings(self) -> Mapping[str, Any] | None:
+        """What a state dict records of its settings, compared on a load (its state is only meaningful under them;
+        default: none)."""
+        return None
 
 
 from .methods.ialm import IALM  # noqa: E402  (its old import path; the seam's types above come first)

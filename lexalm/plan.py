@@ -24,9 +24,10 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from ._checks import caller_level
-from .checkpoint import Writer, check_optimizer_groups, load_outer, read
+from .checkpoint import Loading, Writer, check_optimizer_groups, load_outer, read, read_method
 from .distributed import Sync
 from .method import Method, View
+from .multipliers import Checked
 from .problem import Settled
 from .residuals import Rows
 from .schedules import Schedule, ScheduleWarning
@@ -191,8 +192,8 @@ def load(now: Now, state_dict: Mapping[str, Any]) -> Plan:
     checked = tables.check("multipliers", state["multipliers"], check_sign=True)
     writes = [Write.load("multipliers", n, c) for n, c in checked.items()]
     outer = load_outer(state, i, problem.blocks, len(problem.levels), tables.shapes(), view.device)
-    method_state, more = _checked_method(now, state, outer, settled)
-    penalties = now.in_force(now.state if method_state is KEEP else method_state, i, settled)
+    method_state, more = _checked_method(now, state, outer, settled, checked)
+    penalties = now.in_force(method_state, i, settled)
     check_optimizer_groups(now.optimizer, state["optimizer"])  # what torch's load would refuse, before it
     warn(settled)  # before the writes: an error changes nothing
     return Plan(now.version, optimizer=state["optimizer"], settled=settled, writes=(*writes, *more), outer=outer,
@@ -200,20 +201,13 @@ def load(now: Now, state_dict: Mapping[str, Any]) -> Plan:
 
 
 def _checked_method(
-    now: Now, state: Mapping[str, Any], outer: OuterState, settled: Settled | None
+    now: Now, state: Mapping[str, Any], outer: OuterState, settled: Settled | None, checked: Mapping[str, Checked]
 ) -> tuple[Any, list[Write]]:
-    """The method's state and its tables' loads from a state dict's entry, checked (:data:`KEEP` for a method
-    without state)."""
-    method = now.method
-    if method.key is None:
-        return KEEP, []
-    entry = state.get(method.key)
-    if not isinstance(entry, Mapping) or not set(method.tables) <= set(entry):
-        raise ValueError(f"not a {now.name} state dict (no complete {method.key!r} entry)")
+    """The method's state and its tables' loads from a state dict, checked (:func:`lexalm.checkpoint.read_method`,
+    against the loaded outer state and the checked multipliers' shapes)."""
     view = replace(now.view, outer=outer, settled=now.view.settled or settled)
-    method_state = method.check_saved(view, entry, state)
-    checked = [(kind, now.tables.check(kind, entry[kind])) for kind in method.tables]
-    return method_state, [Write.load(kind, n, c) for kind, tables in checked for n, c in tables.items()]
+    context = Loading.of(view, now.method, {n: c.shape for n, c in checked.items()})
+    return read_method(state, context, type(now.state), now.tables, now.name)
 
 
 def _multiplier_writes(

@@ -23,7 +23,7 @@ from torch import Tensor
 from .functional import row_norms
 from .status import Status
 
-__all__ = ["BlockReport", "Figures", "LevelReport", "Report", "RowStats", "assemble", "build"]
+__all__ = ["BlockReport", "Figures", "Freeze", "LevelReport", "MethodInfo", "Report", "RowStats", "assemble", "build"]
 
 
 class Figures(NamedTuple):
@@ -185,6 +185,64 @@ class LevelReport:
         return self.status == "feasible"
 
 
+REASONS = {
+    "witness": "read feasible at an update (a witness)",
+    "hold": "infeasible, its shift calm over held updates",
+    "empty": "no rows",
+    "exact": "settled under exact inner solves",
+    "settled": "settled to the stages' tol",
+    "calm": "its shift calm over a window of updates",
+    "cap": "its stage cap (max_stage_iterations) reached: not settled",
+}
+"""What each reason a method gives for a freeze (:class:`Freeze`) says in a report."""
+
+
+@dataclass(frozen=True)
+class Freeze:
+    """A level's shift frozen by a method: at which outer iteration and why (a key of :data:`REASONS`)."""
+
+    level: int
+    iteration: int
+    why: str
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    """Where a method stands, beside the levels' statuses (as OSQP's ``info`` beside its ``status``).
+
+    Attributes:
+        phase: What the method is doing, in words (e.g. "level 1 open: its least violation being found").
+        open_level: The level whose shift is being found (``None``: none, every level is frozen).
+        regime: The method's regime (:class:`~lexalm.ShiftAware`: ``"inexact"`` or ``"exact"``; ``""``: it has one).
+        freezes: Every freeze of the run so far, in order.
+        name: The method's name.
+    """
+
+    phase: str
+    open_level: int | None = None
+    regime: str = ""
+    freezes: tuple[Freeze, ...] = ()
+    name: str = "method"
+
+    def lines(self) -> list[str]:
+        """The report's lines for it."""
+        regime = f" ({self.regime} regime)" if self.regime else ""
+        out = [f"{self.name}{regime}: {self.phase}"]
+        out += [f"  level {f.level} frozen at outer iteration {f.iteration}: {REASONS.get(f.why, f.why)}"
+                for f in self.freezes]  # fmt: skip
+        return out
+
+    def to_dict(self) -> dict[str, float]:
+        """``method/open_level`` (while a level is open), ``method/exact_regime`` (where it has a regime) and each
+        frozen level's ``method/level{k}/frozen_at`` (its last freeze)."""
+        out = {} if self.open_level is None else {"method/open_level": float(self.open_level)}
+        if self.regime:
+            out["method/exact_regime"] = float(self.regime == "exact")
+        for f in self.freezes:
+            out[f"method/level{f.level}/frozen_at"] = float(f.iteration)
+        return out
+
+
 @dataclass(frozen=True)
 class Report:
     """The diagnostics of a :class:`~lexalm.HierarchicalALM`; ``print`` it for a table.
@@ -194,6 +252,8 @@ class Report:
         levels: Highest priority first.
         tol: The status rule's tolerance on the shift estimate.
         source: ``"last update"`` or ``"residuals"`` (figures from residuals passed to ``report``).
+        method: The class of the ALM that made it.
+        info: Where the ALM's method stands (:class:`MethodInfo`; ``None``: the method says nothing, as the paper's).
 
     Example:
         >>> import torch
@@ -214,6 +274,7 @@ class Report:
     tol: float
     source: str
     method: str = "HierarchicalALM"
+    info: MethodInfo | None = None
 
     def __iter__(self) -> Iterator[LevelReport]:
         return iter(self.levels)
@@ -243,7 +304,7 @@ class Report:
             out[f"level{lv.level}/violation_limit"] = lv.violation_limit
             for status in get_args(Status):  # one flag per status, "unknown" too
                 out[f"level{lv.level}/{status.replace(' ', '_')}"] = float(lv.status == status)
-        return out
+        return {**out, **(self.info.to_dict() if self.info is not None else {})}
 
     def __str__(self) -> str:
         head = ("level", "block", "penalty", "rows", "viol ‖·‖₂", "viol max", "shift ‖·‖₂", "shift max", "‖λ‖₂")
@@ -270,25 +331,35 @@ class Report:
         lines.append("")
         for lv in self.levels:
             lines.append(f"level {lv.level} (priority {lv.priority}): {self._describe(lv)}")
-        return "\n".join(lines)
+        return "\n".join(lines + (self.info.lines() if self.info is not None else []))
 
     def _describe(self, lv: LevelReport) -> str:
-        shift = f"{_num(lv.shift_limit)} ± {_num(lv.shift_limit_error)}"
+        """A level's status line. Its intervals are those of the largest row's figures, which the status rule fits
+        (:mod:`lexalm.status`); the 2-norms of the table are not fitted."""
+        shift = _limit(lv.shift_limit, lv.shift_limit_error)
+        violation = _limit(lv.violation_limit, lv.violation_limit_error)
         if lv.status == "infeasible":
-            return (f"infeasible: violation {lv.violation_norm:.4g} being minimized (shift ≈ {lv.shift_norm:.4g}); "
-                    f"largest shift {_num(lv.shift_max)}, its limit {shift}")  # fmt: skip
+            return (f"infeasible: violation {lv.violation_norm:.4g} being minimized (shift ≈ {lv.shift_norm:.4g}, "
+                    f"2-norms over its rows); largest row shift {_num(lv.shift_max)}, its limit {shift} (the interval "
+                    "is the largest row's: the status rule fits it, not the 2-norm)")  # fmt: skip
         if lv.status == "feasible":
-            return (f"feasible: largest violation {_num(lv.violation_max)}, its limit "
-                    f"{_num(lv.violation_limit)} ± {_num(lv.violation_limit_error)} (tol {self.tol:g})")  # fmt: skip
+            return f"feasible: largest row violation {_num(lv.violation_max)}, its limit {violation} (tol {self.tol:g})"
         if lv.status == "not settled":
-            return (f"not settled: largest shift {_num(lv.shift_max)}, its limit {shift}, violation limit "
-                    f"{_num(lv.violation_limit)} ± {_num(lv.violation_limit_error)}: neither clearly above nor below "
-                    f"tol {self.tol:g} yet")  # fmt: skip
+            return (f"not settled: largest row shift {_num(lv.shift_max)}, its limit {shift}; largest row violation "
+                    f"{_num(lv.violation_max)}, its limit {violation}: neither clearly above nor below tol "
+                    f"{self.tol:g} yet")  # fmt: skip
         if self.outer_iteration == 0:
             return "unknown (no multiplier update yet)"
         if all(b.rows == 0 for b in lv.blocks):
             return "unknown (no rows at the last update)"
         return "unknown (its figures are not finite)"
+
+
+def _limit(value: float, error: float) -> str:
+    """A fitted limit with its uncertainty, or "no estimate yet" where the rule has none (too few updates)."""
+    return (
+        "no estimate yet" if not (math.isfinite(value) and math.isfinite(error)) else f"{_num(value)} ± {_num(error)}"
+    )
 
 
 def _num(x: float) -> str:
@@ -302,6 +373,7 @@ def assemble(
     outer_iteration: int,
     source: str,
     method: str = "HierarchicalALM",
+    info: MethodInfo | None = None,
 ) -> Report:
     """A :class:`Report` from the blocks' reports per level and each level's decision.
 
@@ -309,13 +381,13 @@ def assemble(
         levels: Per level, highest priority first, its blocks' reports.
         decisions: Per level, its status, limit shift and limit violation (:func:`lexalm.status.decide`).
         tol: The status rule's tolerance.
-        outer_iteration, source, method: As in :class:`Report`.
+        outer_iteration, source, method, info: As in :class:`Report`.
     """
     out = [
         LevelReport(k, blocks[0].priority, tuple(blocks), status, shift.value, shift.error, viol.value, viol.error)
         for k, (blocks, (status, shift, viol)) in enumerate(zip(levels, decisions))
     ]
-    return Report(outer_iteration, tuple(out), tol, source, method)
+    return Report(outer_iteration, tuple(out), tol, source, method, info)
 
 
 def build(
@@ -329,6 +401,7 @@ def build(
     outer_iteration: int,
     source: str,
     method: str = "HierarchicalALM",
+    info: MethodInfo | None = None,
 ) -> Report:
     """A :class:`Report` from every block's figures (a block without: NaN) and each level's decision.
 
@@ -337,10 +410,10 @@ def build(
         priorities, penalties: Per block, its priority and the penalty in force.
         figures: Per block, its :class:`RowStats`.
         multiplier_norm: A block's :math:`\\lVert\\lambda\\rVert_2`.
-        decisions, tol, outer_iteration, source, method: As in :func:`assemble`.
+        decisions, tol, outer_iteration, source, method, info: As in :func:`assemble`.
     """
     blocks = [
         [BlockReport.from_stats(n, priorities[n], k, penalties[n], figures.get(n), multiplier_norm(n)) for n in names]
         for k, names in enumerate(levels)
     ]
-    return assemble(blocks, decisions, tol, outer_iteration, source, method)
+    return assemble(blocks, decisions, tol, outer_iteration, source, method, info)

@@ -10,12 +10,9 @@ from torch import Tensor
 
 from .block import ConstraintBlock
 from .report import RowStats
-from .status import VERDICTS, Limit, Point, Status, decide, keep, stands
+from .status import Decision, Point, observe
 
 __all__ = ["Decision", "OuterState", "Penalties"]
-
-Decision = tuple[Status, Limit, Limit]
-"""A level's status, its limit shift and its limit violation (:func:`lexalm.status.decide`)."""
 
 
 @dataclass(frozen=True)
@@ -56,18 +53,13 @@ class OuterState:
         i = self.iteration + 1
         history, verdicts = [], []
         for k, level in enumerate(levels):
-            old = self.history[k] if k < len(self.history) else ()
-            verdict = self.verdicts[k] if k < len(self.verdicts) else ""
-            given = [floats[n] for n in level if figures[n].rows > 0]
-            if given:  # a level given no rows adds nothing to its history
+            given = [floats[n] for n in level if figures[n].rows > 0]  # a level given no rows adds no point
+            point = None
+            if given:
                 point = Point(i, rates[k], max(f.shift_max for f in given), max(f.violation_max for f in given))
-                old = keep((*old, point))
-                status = decide(old, tol)[0]
-                if status in VERDICTS:
-                    verdict = status
-                elif not stands(verdict, old, tol):
-                    verdict = ""  # a verdict that lapsed does not come back
-            history.append(old)
+            old = self.history[k] if k < len(self.history) else ()
+            h, verdict = observe(old, self.verdicts[k] if k < len(self.verdicts) else "", point, tol)
+            history.append(h)
             verdicts.append(verdict)
         return OuterState(i, figures, tuple(history), tuple(verdicts))
 
@@ -75,23 +67,6 @@ class OuterState:
         """Whether the last update gave rows of ``level`` (every block of it reported, one with rows)."""
         last = self.figures
         return all(n in last for n in level) and any(last[n].rows > 0 for n in level)
-
-    def decisions(self, levels: Sequence[Sequence[str]], tol: float) -> list[Decision]:
-        """Each level's status and limits by :func:`lexalm.status.decide` (unknown: no rows at the last update);
-        where the rule reads "not settled", the level's verdict, if it still stood at the last update."""
-        out = []
-        for k, level in enumerate(levels):
-            history = self.history[k] if k < len(self.history) else ()
-            if not self.given(level):
-                history = ()
-            elif not history:  # figures without a history (a format-1 checkpoint): the rule starts over from them
-                figures = [self.figures[n].floats() for n in level if self.figures[n].rows > 0]
-                shift, violation = max(f.shift_max for f in figures), max(f.violation_max for f in figures)
-                history = (Point(self.iteration, (), shift, violation),)
-            status, shift_limit, violation_limit = decide(history, tol)
-            verdict = self.verdicts[k] if k < len(self.verdicts) else ""  # standing, as of the update
-            out.append((verdict if status == "not settled" and verdict else status, shift_limit, violation_limit))  # type: ignore[arg-type]
-        return out
 
 
 class Penalties:

@@ -71,13 +71,30 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 
-__all__ = ["VERDICTS", "Limit", "Point", "Status", "decide", "keep", "limit", "limits", "stands"]
+if TYPE_CHECKING:
+    from .state import OuterState
+
+__all__ = [
+    "VERDICTS",
+    "Decision",
+    "Limit",
+    "Point",
+    "Status",
+    "decide",
+    "frozen_decisions",
+    "history_decisions",
+    "keep",
+    "limit",
+    "limits",
+    "observe",
+    "stands",
+]
 
 Status = Literal["feasible", "infeasible", "not settled", "unknown"]
 VERDICTS = ("feasible", "infeasible")  # the rule's verdicts (one stands while the window's medians agree: stands)
@@ -122,6 +139,10 @@ class Limit:
     @property
     def lower(self) -> float:
         return self.value - self.error
+
+
+Decision = tuple[Status, Limit, Limit]
+"""A level's status, its limit shift and its limit violation (:func:`decide`)."""
 
 
 def limit(rates: Sequence[Sequence[float]], y: Sequence[float]) -> Limit:
@@ -303,3 +324,80 @@ def _limits(points: Sequence[Point], first_rate: bool = False) -> tuple[Limit, L
     x = [p.rates[:1] if first_rate else p.rates for p in points]
     shift, violation = limits(x, [[p.shift for p in points], [p.violation for p in points]])
     return shift, violation
+
+
+# ---------------------------------------------------------------------- the rule over an ALM's levels
+def observe(history: tuple[Point, ...], verdict: str, point: Point | None, tol: float) -> tuple[tuple[Point, ...], str]:
+    """A level's history and standing verdict after an update that gave it ``point`` (``None``: no rows of it, which
+    changes nothing): the point kept (:func:`keep`), a verdict :func:`decide` reaches taken, one that no longer
+    :func:`stands` dropped (``""``; a verdict that lapsed does not come back until the rule reaches it again)."""
+    if point is None:
+        return history, verdict
+    history = keep((*history, point))
+    status = decide(history, tol)[0]
+    if status in VERDICTS:
+        return history, status
+    return history, verdict if stands(verdict, history, tol) else ""
+
+
+def history_decisions(outer: OuterState, levels: Sequence[Sequence[str]], tol: float) -> list[Decision]:
+    """Each level's status and limits by :func:`decide` over its history (unknown: no rows at the last update);
+    where the rule reads "not settled", the level's verdict, if it still stood at the last update. The rule of a
+    method whose levels are all in force (the paper's)."""
+    out: list[Decision] = []
+    for k, level in enumerate(levels):
+        history = outer.history[k] if k < len(outer.history) else ()
+        if not outer.given(level):
+            history = ()
+        elif not history:  # figures without a history (a format-1 checkpoint): the rule starts over from them
+            figures = [outer.figures[n].floats() for n in level if outer.figures[n].rows > 0]
+            shift, violation = max(f.shift_max for f in figures), max(f.violation_max for f in figures)
+            history = (Point(outer.iteration, (), shift, violation),)
+        status, shift_limit, violation_limit = decide(history, tol)
+        verdict = outer.verdicts[k] if k < len(outer.verdicts) else ""  # standing, as of the update
+        out.append((verdict if status == "not settled" and verdict else status, shift_limit, violation_limit))  # type: ignore[arg-type]
+    return out
+
+
+def frozen_decisions(
+    outer: OuterState,
+    levels: Sequence[Sequence[str]],
+    stage: int,
+    frozen: Sequence[float],
+    spreads: Mapping[int, float],
+    capped: Collection[int],
+    tol: float,
+) -> list[Decision]:
+    """Each level's status from its frozen shift, for a method that finds the levels' shifts one at a time.
+
+    Args:
+        outer: The outer state (the last update's figures).
+        levels: The block names per level.
+        stage: The first level whose shift is not frozen yet (``len(levels)``: all are).
+        frozen: Each frozen level's largest frozen row shift (2-norm of a row), for the levels before ``stage``.
+        spreads: The uncertainty a level's freeze left its shift (a calm window's spread), where there is one.
+        capped: The levels frozen on a cap: how far from settled their shift is, is not known.
+        tol: The tolerance.
+
+    A frozen level is infeasible if its frozen shift is above ``tol`` by more than its uncertainty (the larger of
+    its spread and how far the current figures' largest shift moved from it), feasible if below by as much, else
+    not settled; a level not yet frozen is not settled; one without rows at the last update unknown.
+    """
+    out: list[Decision] = []
+    for k, level in enumerate(levels):
+        if outer.iteration == 0 or not outer.given(level):
+            out.append(decide((), tol))
+            continue
+        figures = [outer.figures[n].floats() for n in level]
+        now = Limit(max(f.shift_max for f in figures), math.inf)
+        if k >= stage:
+            out.append(("not settled", now, Limit(max(f.violation_max for f in figures), math.inf)))
+        elif k in capped:
+            out.append(("not settled", Limit(frozen[k], math.inf), Limit(frozen[k], math.inf)))
+        else:
+            shift = Limit(frozen[k], max(abs(now.value - frozen[k]), spreads.get(k, 0.0)))
+            status: Status = "not settled"
+            if shift.lower > tol or shift.upper <= tol:
+                status = "infeasible" if shift.lower > tol else "feasible"
+            out.append((status, shift, shift))
+    return out

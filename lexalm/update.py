@@ -1,20 +1,27 @@
-"""A chunked outer update: chunks of residuals are checked and evaluated as they come, then committed at once.
+"""Two-phase changes of an ALM's state: a chunked outer update, and a load; each is prepared, then applied.
 
-:class:`OuterUpdate` only stages: it checks each chunk (values, rows given twice)
-and keeps what the ALM's method computes from it (a :class:`ChunkResult`); it writes no
-state of the ALM. :meth:`OuterUpdate.commit` hands the whole update (its :class:`Chunks`)
-to the ALM, which checks it into a :class:`~lexalm.plan.Plan` and applies that (the one
-place where an ALM's state is written); the update's warnings (a :data:`Note` each) come
-after the writes.
+An outer update has three steps, each a visible object over its ALM's :class:`Host` side:
+
+1. :class:`OuterUpdate` stages: it checks each chunk (values, rows given twice) and keeps what the
+   ALM's method computes from it (a :class:`ChunkResult`); it writes no state of the ALM.
+2. :meth:`OuterUpdate.prepare` checks the whole update (its :class:`Chunks`) into a
+   :class:`~lexalm.plan.Plan` (:meth:`Host.host_plan`), nothing written: a :class:`PreparedUpdate`.
+3. :meth:`PreparedUpdate.apply` checks that the ALM has not changed since and writes the plan
+   (:meth:`Host.host_write`, the ALM's one writer); the update's warnings (a :data:`Note` each) come
+   after the writes. :meth:`OuterUpdate.commit` is the two phases at once.
+
+A load is :meth:`HierarchicalALM.prepare_load <lexalm.HierarchicalALM.prepare_load>` (the pre-hooks and
+every check: a :class:`PreparedLoad`, nothing written), then :meth:`PreparedLoad.apply` (the writes, then
+the post-hooks). :class:`lexalm.Batch` prepares every problem's update or load before it applies any.
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import reduce
-from typing import Any
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 from torch import Tensor
@@ -24,7 +31,10 @@ from .block import ConstraintBlock
 from .report import RowStats
 from .residuals import Residual, Rows, check_values, table_shape
 
-__all__ = ["ChunkResult", "Chunks", "Note", "OuterUpdate", "figures"]
+if TYPE_CHECKING:  # (lexalm.plan imports this module)
+    from .plan import Plan
+
+__all__ = ["ChunkResult", "Chunks", "Host", "Note", "OuterUpdate", "PreparedLoad", "PreparedUpdate", "figures", "warn"]
 
 Note = tuple[str, type[Warning]]
 """A warning an outer update gives once it is written: its message and category."""
@@ -76,8 +86,136 @@ def figures(results: Mapping[str, list[ChunkResult]]) -> dict[str, RowStats]:
     return {n: reduce(RowStats.merge, (c.stats for c in chunks)) for n, chunks in results.items()}
 
 
+def warn(notes: Iterable[Note]) -> None:
+    """Give each of a written change's warnings, at the user's line."""
+    for message, category in notes:
+        warnings.warn(message, category, stacklevel=caller_level())
+
+
+class Host(Protocol):
+    """What an outer update and a load need of their ALM: its host side (:class:`~lexalm.HierarchicalALM` is one).
+
+    The ``host_`` members are for the objects of this module, not for a training loop (whose verbs are
+    ``outer_update``, ``load_state_dict`` and ``prepare_load``). They read, and plan, without writing;
+    :meth:`host_write` alone writes.
+    """
+
+    @property
+    def blocks(self) -> tuple[ConstraintBlock, ...]:
+        """The constraint blocks."""
+        ...
+
+    @property
+    def host_version(self) -> int:
+        """What identifies the ALM's state: it changes with every committed update and every load."""
+        ...
+
+    @property
+    def host_defers_dense(self) -> bool:
+        """Whether a dense residual waits for its average over a process group's ranks (evaluated at the plan)."""
+        ...
+
+    def host_parse(self, residuals: Mapping[str, Residual]) -> dict[str, Rows]:
+        """A chunk's residuals parsed into rows (some blocks may be missing); the values are not checked."""
+        ...
+
+    def host_diverged(self) -> str:
+        """What a non-finite residual's message adds (where the run is, the likely cause)."""
+        ...
+
+    def host_evaluate(self, name: str, rows: Rows) -> ChunkResult:
+        """The method's evaluation of one block's rows (an overflow raises); nothing written."""
+        ...
+
+    def host_plan(self, chunks: Chunks) -> Plan:
+        """Every check of a whole update, into the plan of its writes; nothing written."""
+        ...
+
+    def host_write(self, plan: Plan) -> list[Note]:
+        """Write a checked plan (refused, before any write, where the ALM changed since); its warnings to give."""
+        ...
+
+    def host_loaded(self) -> None:
+        """The load post-hooks, once a load is written."""
+        ...
+
+
+def _check_current(host: Host, began: int) -> None:
+    """Refuse an update whose ALM changed since it began."""
+    if host.host_version != began:
+        raise RuntimeError(
+            "the ALM changed since this outer update began (another update was committed, or a state dict "
+            "loaded): its chunks were evaluated on the old multipliers; nothing was written, start a new one"
+        )
+
+
+@dataclass(frozen=True)
+class PreparedUpdate:
+    """An outer update checked into its plan, nothing written (phase one, :meth:`OuterUpdate.prepare`); phase two,
+    :meth:`apply`, writes it.
+
+    Attributes:
+        host: The ALM it updates.
+        plan: What it writes (:class:`~lexalm.plan.Plan`; ``plan.version``: the ALM's version it was checked at).
+    """
+
+    host: Host = field(repr=False)
+    plan: Plan
+
+    def apply(self) -> list[Note]:
+        """Write the update, once.
+
+        Returns:
+            The warnings the update gives (the caller warns: :meth:`OuterUpdate.commit` each,
+            :class:`lexalm.Batch` each distinct one once).
+
+        Raises:
+            RuntimeError: before any write, where the ALM changed since the update began (another update was
+                committed, this one included, or a state dict loaded).
+            ValueError: before any write, where a residual of another shape was given to the ALM's
+                :meth:`~lexalm.HierarchicalALM.lagrangian` since.
+        """
+        _check_current(self.host, self.plan.version)
+        return self.host.host_write(self.plan)
+
+
+@dataclass(frozen=True)
+class PreparedLoad:
+    """A state dict checked into its plan, nothing written (phase one,
+    :meth:`HierarchicalALM.prepare_load <lexalm.HierarchicalALM.prepare_load>`: the pre-hooks have run); phase two,
+    :meth:`apply`, writes it and runs the post-hooks.
+
+    Attributes:
+        host: The ALM it loads into.
+        plan: What it writes (:class:`~lexalm.plan.Plan`).
+    """
+
+    host: Host = field(repr=False)
+    plan: Plan
+
+    def apply(self) -> list[Note]:
+        """Write the state dict, then run the load post-hooks.
+
+        Returns:
+            The warnings the load gives once written (a load plans none).
+
+        Raises:
+            RuntimeError: before any write, where the ALM changed since it was prepared (an update was committed, or
+                a state dict loaded, this one included).
+        """
+        notes = self.host.host_write(self.plan)
+        self.host.host_loaded()
+        return notes
+
+
 class OuterUpdate:
     """A staged outer update, committed as one outer iteration (see :meth:`HierarchicalALM.outer_update`).
+
+    Two phases: :meth:`prepare` checks the staged chunks into a :class:`PreparedUpdate` (nothing written), whose
+    :meth:`~PreparedUpdate.apply` writes; :meth:`commit` (or leaving the ``with`` block) does both and warns.
+
+    Args:
+        host: The ALM, whose :class:`Host` side parses, evaluates, plans and writes.
 
     Example:
         >>> import torch
@@ -92,26 +230,11 @@ class OuterUpdate:
         (1, [-1.0, -2.0, -3.0, -0.0])
     """
 
-    def __init__(
-        self,
-        blocks: Mapping[str, ConstraintBlock],
-        parse: Callable[[Mapping[str, Residual]], dict[str, Rows]],
-        evaluate: Callable[[str, Rows], ChunkResult],
-        plan: Callable[[Chunks], Any],
-        apply: Callable[[Any], list[Note]],
-        defer_dense: bool = False,
-        version: Callable[[], object] = lambda: None,
-        context: Callable[[], str] | None = None,
-    ) -> None:
-        """Made by :meth:`HierarchicalALM.outer_update`, which passes its parsing, evaluation, ``plan`` (every check
-        of a commit, into a :class:`~lexalm.plan.Plan`), ``apply`` (its writes, which return the warnings to give),
-        ``version``: what identifies the ALM's state (it changes with every commit and load), and ``context``: what a
-        non-finite residual's message adds."""
-        self._blocks = blocks
-        self._parse, self._evaluate, self._plan, self._apply = parse, evaluate, plan, apply
-        self._version, self._began = version, version()
-        self._defer_dense = defer_dense  # dense residuals wait for their average over the ranks
-        self._context = context
+    def __init__(self, host: Host) -> None:
+        self._host = host
+        self._blocks = {b.name: b for b in host.blocks}
+        self._began = host.host_version
+        self._defer_dense = host.host_defers_dense  # dense residuals wait for their average over the ranks
         self._open = True
         self._staged = Chunks()
         self._seen: dict[str, Tensor] = {}  # rows given so far, built from a block's second chunk on
@@ -121,31 +244,24 @@ class OuterUpdate:
         if not self._open:
             raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
         self._check_current()
-        staged, blocks = self._staged, self._blocks
+        staged, host = self._staged, self._host
         # the indices copied: a buffer the caller refills for the next chunk must not move these rows
         parsed = {
-            n: r if r.index is None else replace(r, index=r.index.clone()) for n, r in self._parse(residuals).items()
+            n: r if r.index is None else replace(r, index=r.index.clone())
+            for n, r in host.host_parse(residuals).items()
         }
         masks: dict[str, Tensor] = {}
         for name, rows in parsed.items():
             if name in staged.shapes and rows.shape != staged.shapes[name]:
                 earlier = staged.shapes[name]
                 raise ValueError(f"block {name!r}: shape {rows.shape} differs from an earlier chunk's {earlier}")
-            check_values(blocks[name], rows, self._context)
+            check_values(self._blocks[name], rows, host.host_diverged)
             if name in staged.names():  # a later chunk of this block: its rows must be new
-                mask = self._seen.get(name)
-                if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask
-                    n = table_shape(blocks[name], rows.shape)[0]
-                    mask = torch.zeros(n, dtype=torch.bool, device=rows.values.device)
-                    for earlier in self._given(name):
-                        mask[slice(None) if earlier is None else earlier] = True
-                hit = mask if rows.index is None else mask[rows.index]
-                if bool(hit.any()):
-                    first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
-                    raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
-                masks[name] = mask
+                masks[name] = self._unseen(name, rows)
         results = {  # every block of the chunk evaluated (an overflow raises here) before any is staged
-            n: self._evaluate(n, rows) for n, rows in parsed.items() if not (self._defer_dense and rows.index is None)
+            n: host.host_evaluate(n, rows)
+            for n, rows in parsed.items()
+            if not (self._defer_dense and rows.index is None)
         }
         for name, rows in parsed.items():
             if name in results:
@@ -157,41 +273,57 @@ class OuterUpdate:
                 masks[name][slice(None) if rows.index is None else rows.index] = True
                 self._seen[name] = masks[name]
 
+    def _unseen(self, name: str, rows: Rows) -> Tensor:
+        """The mask of the rows given so far of ``name`` (not yet marked with ``rows``); a row of ``rows`` among
+        them is an error."""
+        mask = self._seen.get(name)
+        if mask is None:  # built on the second chunk only: one chunk costs no O(rows) mask
+            n = table_shape(self._blocks[name], rows.shape)[0]
+            mask = torch.zeros(n, dtype=torch.bool, device=rows.values.device)
+            for earlier in self._given(name):
+                mask[slice(None) if earlier is None else earlier] = True
+        hit = mask if rows.index is None else mask[rows.index]
+        if bool(hit.any()):
+            first = int(hit.nonzero()[0, 0]) if rows.index is None else int(rows.index[hit][0])
+            raise ValueError(f"block {name!r}: row {first} was already given in this outer update")
+        return mask
+
     def _given(self, name: str) -> list[Tensor | None]:
         """The indices of the chunks staged for ``name`` (``None`` for a dense one)."""
         given: list[Tensor | None] = [r.index for r in self._staged.results.get(name, [])]
         return given + ([None] if name in self._staged.pending else [])
 
     def commit(self) -> None:
-        """Commit every staged chunk as one outer iteration (see :meth:`HierarchicalALM.outer_update`); the warnings
-        of the update come after its writes."""
-        for message, category in self.prepare()():
-            warnings.warn(message, category, stacklevel=caller_level())
+        """Commit every staged chunk as one outer iteration (see :meth:`HierarchicalALM.outer_update`): the two phases,
+        :meth:`prepare` then :meth:`PreparedUpdate.apply`; the warnings of the update come after its writes."""
+        warn(self.prepare().apply())
 
-    def prepare(self) -> Callable[[], list[Note]]:
-        """Every check of :meth:`commit`, nothing written; closes the update and returns its writes, which raise
-        only where the ALM changed in between (another update or a load, or a residual of another shape), before
-        writing anything, and return the warnings the update has to give (:class:`lexalm.Batch` checks all its
-        problems' updates, then writes them all, then warns)."""
+    def prepare(self) -> PreparedUpdate:
+        """Phase one of :meth:`commit`: every check, nothing written. Closes the update.
+
+        Returns:
+            The update checked into its plan; its :meth:`~PreparedUpdate.apply` (phase two) writes it, raising only
+            where the ALM changed in between (:class:`lexalm.Batch` prepares all its problems' updates, then applies
+            them all, then warns).
+
+        Raises:
+            RuntimeError: the update is closed, or the ALM changed since it began.
+            KeyError, ValueError: what the plan refuses (a block never given, a shape, a penalty; see
+                :func:`lexalm.plan.update`).
+        """
         if not self._open:
             raise RuntimeError("this outer update is closed")
         self._open = False
         self._check_current()
-        plan = self._plan(self._staged)
-
-        def checked() -> list[Note]:
-            self._check_current()
-            return self._apply(plan)
-
-        return checked
+        return PreparedUpdate(self._host, self._host.host_plan(self._staged))
 
     def _check_current(self) -> None:
-        if self._version() != self._began:
+        """Refuse, and close, an update whose ALM changed since it began."""
+        try:
+            _check_current(self._host, self._began)
+        except RuntimeError:
             self._open = False
-            raise RuntimeError(
-                "the ALM changed since this outer update began (another update was committed, or a state dict "
-                "loaded): its chunks were evaluated on the old multipliers; nothing was written, start a new one"
-            )
+            raise
 
     def __enter__(self) -> OuterUpdate:
         return self

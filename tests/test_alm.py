@@ -13,10 +13,18 @@ import torch
 from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, cones
 
 
+def _shape_known(alm: HierarchicalALM, name: str) -> bool:
+    try:
+        alm.multipliers(name)
+    except RuntimeError:  # "shape is not known yet"
+        return False
+    return True
+
+
 def snapshot(alm: HierarchicalALM):
     return (
         alm.outer_iteration,
-        {b.name: alm.multipliers(b.name) for b in alm.blocks if alm._tables.shapes()[b.name] is not None},
+        {b.name: alm.multipliers(b.name) for b in alm.blocks if _shape_known(alm, b.name)},
         {b.name: alm.penalty(b.name) for b in alm.blocks},
         copy.deepcopy(alm.optimizer.state_dict()),
         str(alm.report()),
@@ -68,7 +76,7 @@ def train(alm, model, X, y, outer, inner, batches=None):
 
 
 # ---------------------------------------------------------------- optimizer contract
-def test_is_an_optimizer_and_works_with_lr_schedulers():
+def test_the_alm_works_as_a_torch_optimizer():
     X, y, model = regression()
     opt = torch.optim.SGD(model.parameters(), lr=0.1)
     alm = HierarchicalALM(opt, blocks(40), method=IALM())
@@ -173,7 +181,7 @@ def test_chunked_update_equals_one_full_update():
             assert math.isclose(getattr(a, f), getattr(b, f), rel_tol=1e-12, abs_tol=1e-15)
 
 
-def test_rows_not_given_keep_their_multipliers_and_empty_index():
+def test_rows_not_given_keep_their_multipliers():
     alm = HierarchicalALM(
         torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.1),
         [ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")],
@@ -238,7 +246,7 @@ def test_dtypes_low_precision_residuals_are_upcast():
     assert b.dtype == torch.float64
 
 
-def test_shape_taken_from_first_full_residual_and_single_cone_block():
+def test_a_block_s_shape_is_taken_from_its_first_full_residual():
     x = torch.zeros(2, requires_grad=True)
     alm = HierarchicalALM(
         torch.optim.SGD([x], lr=0.1),
@@ -263,7 +271,7 @@ def test_shape_taken_from_first_full_residual_and_single_cone_block():
         alm.lagrangian(torch.tensor(0.0), {"soc": (torch.zeros(1, 3), torch.tensor([0])), "s": torch.tensor(0.0)})
 
 
-def test_initial_multipliers_and_their_sign():
+def test_initial_multipliers_are_checked_before_use():
     x = torch.zeros(1, requires_grad=True)
     blk = [ConstraintBlock("a", cones.Nonpositive(), shape=(2,), penalty=1.0, reduction="sum")]
     alm = HierarchicalALM(
@@ -391,7 +399,7 @@ BAD = {
 
 
 @pytest.mark.parametrize("case", BAD, ids=list(BAD))
-def test_bad_residuals_raise_and_change_nothing(primed, case):
+def test_bad_residuals_are_refused_before_any_write(primed, case):
     alm, model, X = primed
     mutate, err, msg = BAD[case]
     before = snapshot(alm)
@@ -532,7 +540,7 @@ def test_default_penalties_per_level():
 
 
 # ---------------------------------------------------------------- reports
-def test_report_with_residuals_changes_nothing_and_moves_with_to():
+def test_a_report_on_given_residuals_changes_nothing():
     X, y, model, alm = make_mlp_run()
     assert [lv.status for lv in alm.report()] == ["unknown", "unknown"]
     fresh = alm.report().to_dict()  # before, an unknown level's flags were all 0, "unknown" had none
@@ -569,8 +577,8 @@ def long_run_problem(outer: int):
     )
     for _ in range(outer):
         g0, g1 = alm.penalty("high"), alm.penalty("low")
-        t0 = 1.0 + float(alm._tables.table("multipliers", "high").values) / g0  # piece where x - 1 - lam0/g0 > 0
-        t1 = 2.0 + float(alm._tables.table("multipliers", "low").values) / g1  # piece where x - 2 - lam1/g1 < 0
+        t0 = 1.0 + float(alm.multipliers("high")) / g0  # piece where x - 1 - lam0/g0 > 0
+        t1 = 2.0 + float(alm.multipliers("low")) / g1  # piece where x - 2 - lam1/g1 < 0
 
         def L(v, g0=g0, g1=g1, t0=t0, t1=t1):
             return 0.5 * (v - 5) ** 2 + 0.5 * g0 * max(v - t0, 0) ** 2 + 0.5 * g1 * min(v - t1, 0) ** 2

@@ -35,7 +35,7 @@ def batched_residuals(cases, X):
 
 
 @pytest.mark.convergence
-def test_ik_batch_of_20_matches_the_single_runs_and_a_hard_problem_holds_back_no_other():
+def test_an_ik_batch_of_20_runs_each_problem_as_its_single_run():
     """The 20 IK stacks of ``tests/problems.py`` (limits | 6-D task | posture) in one batch, exact inner solves:
     each problem ends its stages when its single run does, on the same iterates; the 19 well-conditioned ones reach
     their exact answers (cvxpy) within 1e-6 while the near-degenerate seed 11 stays "not settled" on its posture
@@ -139,7 +139,7 @@ def tables(batch, names=("high", "low")):
     return [(a.outer_iteration, *(a.multipliers(n).tolist() for n in names)) for a in batch]
 
 
-def test_bad_residuals_name_the_block_or_problem_and_change_nothing():
+def test_a_batch_refuses_bad_residuals_naming_the_block_or_problem():
     xs, batch = small_batch()
     before = tables(batch)
     X = torch.stack(xs).detach()
@@ -183,7 +183,7 @@ def test_a_commit_refused_by_one_problem_writes_no_problem():
         batch.update_multipliers({"a": torch.ones(3, 1), "b": torch.ones(3, 4)})
     assert [a.outer_iteration for a in batch] == [0, 0, 0]
     for alm in batch:
-        assert alm._settled is None and alm.penalty("b") == 5.0  # the default, no row factor yet
+        assert alm.penalty("b") == 5.0  # the default, no row factor yet (a shape is unknown: not settled)
         with pytest.raises(RuntimeError, match="shape is not known yet"):
             alm.multipliers("b")
     batch = Batch([undeclared(), undeclared()])  # and the same update goes through without the overflow
@@ -215,7 +215,7 @@ def test_warnings_made_errors_come_after_every_problem_is_written():
         quiet.update_multipliers(case7_residuals(torch.stack(twins).detach() + 1))
     for a, b in zip(batch, quiet, strict=True):
         assert a.outer_iteration == b.outer_iteration == 1
-        assert a._state.progress.warned == b._state.progress.warned == {"gradients"}
+        assert a.method_state.progress.warned == b.method_state.progress.warned == {"gradients"}
         assert torch.equal(a.multipliers("high"), b.multipliers("high"))
     # one StagedALM alone: the same (its update is written whole before the warning is raised)
     x = torch.zeros(3, requires_grad=True)
@@ -224,10 +224,10 @@ def test_warnings_made_errors_come_after_every_problem_is_written():
         warnings.simplefilter("error")
         with pytest.raises(RuntimeWarning, match="no gradients"):
             alone.update_multipliers({"high": torch.ones(1)})
-    assert alone.outer_iteration == 1 and alone._state.progress.warned == {"gradients"}
+    assert alone.outer_iteration == 1 and alone.method_state.progress.warned == {"gradients"}
 
 
-def test_construction_refuses_shared_state_and_mismatched_problems():
+def test_a_batch_refuses_problems_that_share_state_or_differ_in_levels():
     x = torch.zeros(3, requires_grad=True)
     opt = torch.optim.SGD([x], lr=0.1)
     block = ConstraintBlock("c", cones.Nonpositive(), shape=(1,))
@@ -263,7 +263,7 @@ def test_a_slice_is_a_batch_of_the_same_alms():
         batch[2:2]
 
 
-def test_state_dict_round_trip_and_a_refused_load_changes_nothing():
+def test_a_batch_state_dict_round_trips_or_is_refused_whole():
     _, batch = small_batch()
     saved = copy.deepcopy(batch.state_dict())
     _, fresh = adam_problems([0, 1, 2])
@@ -335,12 +335,13 @@ def test_a_refused_load_leaves_a_fresh_batch_fresh():
     fresh = Batch([undeclared(), undeclared()])
     with pytest.raises(ValueError, match=r"^problem 1: "):
         fresh.load_state_dict(saved)
-    assert [a.outer_iteration for a in fresh] == [0, 0] and all(a._settled is None for a in fresh)
+    assert [a.outer_iteration for a in fresh] == [0, 0]
+    assert all(a.state_dict()["blocks"]["b"]["shape"] is None for a in fresh)  # no shape taken from it
     fresh.update_multipliers({"a": torch.ones(2, 2), "b": torch.ones(2, 3)})  # its own shapes still go
     assert fresh[0].multipliers("a").shape == (2,)
 
 
-def test_a_chunked_batch_update_is_the_problems_chunked_updates_and_a_bad_chunk_writes_nothing():
+def test_a_chunked_batch_update_is_each_problem_s_atomic_chunked_update():
     """Rows by index in two chunks (a list of per-problem (values, index) pairs, some blocks per chunk): the same
     multipliers as each problem's own chunked update; a chunk that fails for one problem closes the update, and
     nothing is written for any problem (the chunk was staged for the problems before it)."""
@@ -386,7 +387,7 @@ def test_a_chunked_batch_update_is_the_problems_chunked_updates_and_a_bad_chunk_
     assert [a.outer_iteration for a in batch] == [2, 2]
 
 
-def test_warnings_keep_python_s_filters_and_show_once_records():
+def test_update_warnings_obey_python_s_warning_filters():
     """An update gives its warnings with warnings.warn at the user's line: a warning the default filter showed once
     stays shown once across updates (before: every update reset the record, and it came back each outer
     iteration), a filter by module hides StagedALM's, and a filter by the start of the message hides a batch's."""
@@ -424,7 +425,7 @@ def test_warnings_keep_python_s_filters_and_show_once_records():
     assert not caught
 
 
-def test_load_hooks_run_before_the_checks_and_a_refusing_one_loads_no_problem():
+def test_a_batch_load_runs_pre_hooks_before_any_check_or_write():
     """A pre-hook that translates an old state dict is applied before the checks (before: the checks ran on a
     hook-less copy and refused it); one that raises on problem 1 leaves problem 0 as it was."""
     _, batch = small_batch()
@@ -474,7 +475,7 @@ def test_a_residual_of_another_shape_given_during_an_update_writes_nothing():
     assert alm.outer_iteration == 0 and alm.multipliers("q").tolist() == [0.0, 0.0]
 
 
-def test_the_report_refuses_unknown_statuses_and_levels_and_names_a_mixed_batch():
+def test_batch_report_refuses_an_unknown_status_or_level():
     """BatchReport.problems with a typo'd status or a level the problems lack is an error (before: [] for a typo);
     a batch of HierarchicalALM and StagedALM problems is titled by neither alone; the levels check ignores the order
     of names within a level."""

@@ -61,7 +61,7 @@ def test_moreau_decomposition(cone, z):
 )
 @settings(max_examples=200, deadline=None)
 @given(z=vectors(2, 2))
-def test_idempotent_and_nearest(cone, z):
+def test_a_projection_is_the_nearest_point_of_the_set(cone, z):
     p = cone.project(z)
     assert torch.allclose(cone.project(p), p, atol=1e-12)
     # nearest point: no point of the set (projections of random points) is closer
@@ -93,7 +93,7 @@ def test_second_order_gradient_is_finite_at_zero_x():
     assert torch.isfinite(z.grad).all()
 
 
-def test_elementwise_closed_forms_and_violation():
+def test_elementwise_sets_match_their_closed_forms():
     z = torch.tensor([[-2.0, 3.0], [0.5, -0.5]])
     assert torch.equal(cones.Nonpositive().project(z), torch.tensor([[-2.0, 0.0], [0.0, -0.5]]))
     assert torch.equal(cones.Nonnegative().project_polar(z), torch.tensor([[-2.0, 0.0], [0.0, -0.5]]))

@@ -61,7 +61,7 @@ def test_global_step_hooks_run_once_per_step_as_for_the_bare_optimizer(cls):
             h.remove()
 
 
-def test_an_ema_hook_sees_the_same_weights_wrapped_and_bare_when_the_steps_agree():
+def test_an_ema_hook_sees_the_wrapped_steps_as_the_bare_ones_when_inactive():
     """With the constraint inactive (penalty term zero) the wrapped steps are the bare ones, so a global EMA ends
     bit for bit the same: one call per step."""
     ema = {}
@@ -120,7 +120,7 @@ def _trained(cls, inference: bool, steps: int = 4):
 
 
 @pytest.mark.parametrize("cls", [HierarchicalALM, StagedALM])
-def test_updates_and_loads_under_inference_mode_train_on_as_outside_it(cls):
+def test_writes_under_inference_mode_leave_the_alm_trainable(cls):
     """Under torch.inference_mode an update, a load (the base optimizer's state too) and a first lagrangian of an
     undeclared shape are written as outside it: the next training steps run, bit for bit the same (before: the
     tables became inference tensors and the next step failed with "Inference tensors cannot be saved for
@@ -138,7 +138,7 @@ def test_updates_and_loads_under_inference_mode_train_on_as_outside_it(cls):
     alm.zero_grad()
     alm.lagrangian((x - 1).square().sum(), {"a": x + 1}).backward()
     alm.step()
-    assert not alm._tables.table("multipliers", "a").values.is_inference()
+    assert not alm._tables.table("multipliers", "a").values.is_inference()  # private: the stored table itself
 
 
 @pytest.mark.parametrize(
@@ -191,14 +191,14 @@ def test_a_staged_state_dict_loads_only_into_the_settings_it_ran_with(other):
     _, same = _staged_mid_stage()
     same.load_state_dict(saved)
     assert same.outer_iteration == 3
-    older = {**saved, "stages": {k: v for k, v in saved["stages"].items() if k != "settings"}}
+    older = {k: v for k, v in saved.items() if k != "method_settings"}  # as an older lexalm's, upgraded
     _, again = _staged_mid_stage(**other)
     with pytest.warns(UserWarning, match="records no settings"):
         again.load_state_dict(older)  # cannot be checked: said, and loaded
     assert again.outer_iteration == 3
 
 
-def test_a_state_dict_names_its_base_optimizer_and_method():
+def test_a_load_refuses_another_base_optimizer_or_method():
     """A state dict of an ALM over Adam into one over SGD (torch's own loads accept it) is refused like every other
     mismatch, naming the classes; one of another method likewise; older state dicts, which record neither, load."""
     x = torch.zeros(2, requires_grad=True)
@@ -239,7 +239,7 @@ def test_default_penalties_that_leave_the_dtype_within_the_horizon_are_said_at_c
             assert f"'b0' (Polynomial(scale=15.0, power=18), torch.float32) at i={top}" in messages[0]
 
 
-def test_a_non_finite_residual_at_an_update_says_where_the_run_is_and_what_to_try():
+def test_a_non_finite_residual_at_an_update_gives_an_actionable_error():
     """SGD at a step too long for the penalties (15 (i+1)^2 above) diverges: the update's error names the outer
     iteration, the penalties in force and a smaller learning rate (before: only the block and the row), and writes
     nothing."""

@@ -67,7 +67,7 @@ def test_two_level_curved_cases(case):
 
 
 @pytest.mark.parametrize("name, flat_answer", [("1", [7 / 6]), ("5", None)])
-def test_three_level_cases_decay_second_order_and_avoid_flat(name, flat_answer):
+def test_three_level_cases_converge_at_second_order_to_the_lexicographic_answer(name, flat_answer):
     case = CASE[name]
     if flat_answer is None:
         flat_answer, _ = lexicographic(np.array(case.c), qp_levels(case, flat=True), flat=True)
@@ -153,7 +153,7 @@ def test_one_level_random_qp_mean_weights():
     assert err(xs[-1], case.flat) <= 1e-6
 
 
-def test_remark_1_feasible_problem_gives_constrained_solution_and_multipliers():
+def test_remark_1_a_feasible_problem_gives_its_kkt_point():
     import cvxpy as cp
 
     rng = np.random.default_rng(7)

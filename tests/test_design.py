@@ -8,9 +8,7 @@ a load, a move, a StagedALM through its stages and pin, a Batch's update and loa
 from __future__ import annotations
 
 import inspect
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import pytest
 import torch
@@ -18,6 +16,7 @@ import torch
 from lexalm import IALM, Batch, ConstraintBlock, HierarchicalALM, StagedALM, cones
 from lexalm.method import Advance
 from lexalm.multipliers import MultiplierTable
+from lexalm.records import Invalid
 from lexalm.state import Penalties
 
 STATE = {"_outer", "_state", "_settled", "_version", "_device"}  # the shell's state (the tables are watched apart)
@@ -93,7 +92,7 @@ def test_every_write_of_state_is_made_by_apply(writes):
     alm.to("cpu")
     y, staged = _case7(StagedALM)
     _run(y, staged, 12)
-    assert staged.stage == 2 and staged.state_dict()["stages"]["pin"] is not None  # the pin was made, and added
+    assert staged.stage == 2 and staged.state_dict()["method_state"]["pin"] is not None  # the pin was made, and added
     staged.load_state_dict(staged.state_dict())
     pairs = [_case7() for _ in range(2)]
     batch = Batch([a for _, a in pairs])
@@ -105,14 +104,18 @@ def test_every_write_of_state_is_made_by_apply(writes):
 
 @dataclass(frozen=True)
 class Counted:
+    """The variant's state, a record: lexalm.records writes it and reads it back, its types checked."""
+
     updates: int
+
+    def validate(self, context):  # what the types cannot say
+        if self.updates != context.view.outer.iteration:
+            raise Invalid("updates", f"{self.updates} for outer iteration {context.view.outer.iteration}")
 
 
 class CountingIALM(IALM):
     """The paper's method with a state of its own (how many updates it has seen) and penalties twice the
-    schedules': a variant through the seam, in a few lines."""
-
-    key = "counting"
+    schedules': a variant through the seam, in a few lines (no checkpoint code)."""
 
     def initial(self, problem):
         return Counted(0)
@@ -124,28 +127,21 @@ class CountingIALM(IALM):
         assert view.outer.iteration == state.updates + 1  # the update's new outer state
         return Advance(Counted(state.updates + 1))
 
-    def dump(self, state) -> dict[str, Any]:
-        return {"updates": state.updates}
 
-    def check_saved(self, view, saved: Mapping[str, Any], state_dict):
-        if not isinstance(saved.get("updates"), int) or saved["updates"] != state_dict["outer_iteration"]:
-            raise ValueError(f"counting: updates {saved.get('updates')!r} for outer iteration "
-                             f"{state_dict['outer_iteration']}")  # fmt: skip
-        return Counted(saved["updates"])
-
-
-def test_a_method_with_its_own_state_plugs_in_and_round_trips():
+def test_a_method_with_its_own_state_plugs_in_checkpoints_included():
     x, alm = _case7(method=CountingIALM())
     assert alm.penalty("high") == 30.0  # the schedule's 15, doubled by the method's in_force
     _run(x, alm, 3)
-    assert alm._state == Counted(3) and alm.state_dict()["counting"] == {"updates": 3}
+    assert alm.method_state == Counted(3) and alm.state_dict()["method_state"] == {"updates": 3}
     _, other = _case7(method=CountingIALM())
-    bad = alm.state_dict()
-    bad["counting"] = {"updates": 7}
-    with pytest.raises(ValueError, match="counting: updates 7 for outer iteration 3"):
-        other.load_state_dict(bad)
-    assert other.outer_iteration == 0 and other._state == Counted(0)  # nothing written
+    for saved, refused in (
+        ({"updates": 7}, r"method_state\.updates 7 for outer iteration 3"),  # its validate
+        ({"updates": "3"}, r"method_state\.updates must be an int, got '3'"),  # its types
+    ):
+        with pytest.raises(ValueError, match=refused):
+            other.load_state_dict({**alm.state_dict(), "method_state": saved})
+        assert other.outer_iteration == 0 and other.method_state == Counted(0)  # nothing written
     other.load_state_dict(alm.state_dict())
-    assert other._state == Counted(3) and torch.equal(other.multipliers("low"), alm.multipliers("low"))
-    with pytest.raises(ValueError, match="no complete 'counting' entry"):
+    assert other.method_state == Counted(3) and torch.equal(other.multipliers("low"), alm.multipliers("low"))
+    with pytest.raises(ValueError, match="method_state must be a mapping of Counted's fields"):  # the paper's: None
         _case7(method=CountingIALM())[1].load_state_dict(_case7(method=IALM())[1].state_dict())

@@ -71,7 +71,7 @@ def test_the_default_method_on_two_ranks_equals_one_process_over_the_union(tmp_p
     assert any(v != 0 for k, v in ref["report"].items() if "multiplier_norm" in k)  # the test can fail
 
 
-def test_process_group_choice_and_stagedalm_refusal():
+def test_each_alm_accepts_only_the_process_groups_it_can_sync():
     """ "auto" without a group (or with one rank) syncs nothing; a bad value is an error; StagedALM refuses a group."""
     import datetime
 
@@ -88,7 +88,7 @@ def test_process_group_choice_and_stagedalm_refusal():
     try:
         x = torch.zeros(1, requires_grad=True)
         blocks = [ConstraintBlock("a", cones.Zero(), shape=(1,))]
-        assert HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, method=IALM())._sync is None  # "auto", one rank
+        assert HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, method=IALM())._sync is None  # private: one rank
         group = dist.new_group([0])
         synced = HierarchicalALM(torch.optim.SGD([x], lr=0.1), blocks, process_group=group, method=IALM())
         synced.update_multipliers({"a": torch.tensor([2.0])})  # one rank: the same update as without a group

@@ -79,7 +79,7 @@ def test_no_recompile_across_outer_iterations():
     assert counter.frame_count == 1
 
 
-def test_staged_alm_recompiles_once_per_stage_and_never_within_one():
+def test_staged_alm_compiles_once_per_stage():
     """Three stages (two levels, each stage capped at one outer iteration): three compilations, one per stage (before:
     one more, since the step's gradient record changed from None to a tensor under the compiled step's guards)."""
     import warnings
@@ -141,7 +141,7 @@ def test_vmap_solves_many_small_problems_at_once():
     assert torch.allclose(x, c.clamp(max=0.0), atol=1e-6)
 
 
-def test_autocast_bf16_keeps_multipliers_in_float32_and_matches_float32_training():
+def test_autocast_bf16_gives_float32_multipliers_that_match_float32_training():
     def train(autocast: bool):
         torch.manual_seed(0)
         net = torch.nn.Sequential(torch.nn.Linear(3, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))

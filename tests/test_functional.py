@@ -6,7 +6,7 @@ from lexalm import cones
 from lexalm import functional as F
 
 
-def test_term_and_update_by_hand():
+def test_the_functional_core_matches_a_hand_computed_example():
     # c = (1, -2), lam = (-1, 0), gamma = 2, K = R_-^2:
     # z = c - lam/gamma = (1.5, -2); d = max(z, 0) = (1.5, 0)
     c = torch.tensor([1.0, -2.0])
@@ -37,7 +37,7 @@ def test_gradient_is_gamma_times_displacement_for_every_cone():
         assert torch.isclose(F.penalty_term(c.detach(), lam, 3.0, cone), value), cone
 
 
-def test_zero_rows_and_gradient():
+def test_penalty_term_gradient_by_hand():
     empty = torch.zeros(0, 3)
     assert F.penalty_term(empty, empty, 1.0, cones.Zero(), "mean") == 0
     c = torch.tensor([3.0], requires_grad=True)
@@ -45,7 +45,7 @@ def test_zero_rows_and_gradient():
     assert torch.equal(c.grad, torch.tensor([12.0]))  # d/dc 2 c^2
 
 
-def test_mean_is_sum_with_scaled_penalty_and_multipliers():
+def test_mean_reduction_is_the_sum_with_inputs_scaled_by_1_over_n():
     g = torch.Generator().manual_seed(0)
     c, lam = torch.randn(5, 2, generator=g, dtype=torch.float64), -torch.rand(5, 2, generator=g, dtype=torch.float64)
     n, gamma = c.shape[0], 3.0

@@ -21,7 +21,7 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def test_the_quickstart_keeps_its_cap_and_reports_the_floor_infeasible():
+def test_the_paper_method_reads_the_quickstart_s_hierarchy_on_three_seeds():
     """Three seeds: the cap (satisfiable) holds and the floor's shift is within 10% on each; no final status is
     wrong, and at least two of the three runs read both levels right. Which runs read "not settled" depends on
     the CPU's rounding (seed 0 on an AVX2 machine: the cap's fitted limit straddles tol, a late spike widens the
@@ -60,7 +60,7 @@ def test_a_noisy_feasible_level_is_never_called_infeasible():
     assert reports[-1].levels[1].status == "infeasible"
 
 
-def test_the_default_finds_the_floor_s_shift_and_its_multipliers_stop_growing():
+def test_the_default_s_multipliers_stop_growing_once_the_floor_s_shift_is_frozen():
     """lexalm's default (ShiftAware) on the quickstart, three seeds: the floor's shift within 10% of sqrt(26) 0.3 and
     read infeasible, no final status wrong, and once the floor's shift is frozen its multipliers stop growing (the
     paper's IALM's grow every update: by 4-9% per 10 updates on these problems). What it does not reach here is in
@@ -71,8 +71,8 @@ def test_the_default_finds_the_floor_s_shift_and_its_multipliers_stop_growing():
         o = outcome(problem, reports)
         assert abs(o["shift_error"]) <= 0.1, seed
         assert o["verdict"] != "wrong" and o["statuses"][1] == "infeasible", (seed, o["statuses"])
-        frozen = [i for level, i, _ in alm._state.freezes if level == 1]
-        assert frozen and frozen[0] <= 20, (seed, alm._state.freezes)
+        frozen = [i for level, i, _ in alm.method_state.freezes if level == 1]
+        assert frozen and frozen[0] <= 20, (seed, alm.method_state.freezes)
         assert not growing(reports, frozen[0]), seed
     _, paper, _ = train(problem, seed=0, method=IALM())
     assert growing(paper, 11)  # the paper's method, for contrast: its multipliers grow to the end

@@ -16,7 +16,7 @@ def test_readme_quickstart_is_the_example_file():
     assert block.strip() == body.strip()
 
 
-def test_quickstart_runs_and_reports_the_hierarchy():
+def test_the_quickstart_reports_the_hierarchy():
     out = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "quickstart.py")], capture_output=True, text=True, check=True
     ).stdout
@@ -26,7 +26,7 @@ def test_quickstart_runs_and_reports_the_hierarchy():
     assert "level 1 (priority 1): infeasible" in out
     # the floor misses by 0.3 on each of its 26 rows: shift sqrt(26) * 0.3 = 1.53, within 10% at this budget
     shift = float(
-        re.search(r"level 1 \(priority 1\): infeasible: violation \S+ being minimized \(shift ≈ ([0-9.]+)\)", out)[1]
+        re.search(r"level 1 \(priority 1\): infeasible: violation \S+ being minimized \(shift ≈ ([0-9.]+),", out)[1]
     )
     assert abs(shift / (0.3 * 26**0.5) - 1) < 0.1
     cap = float(re.search(r"max f: (\S+) \(cap", out)[1])

@@ -66,7 +66,7 @@ def same_state(a, b, statuses=True):
 # ---------------------------------------------------------------- 1. copies keep everything
 @pytest.mark.parametrize("alm_class", [HierarchicalALM, StagedALM])
 @pytest.mark.parametrize("how", ["pickle", "torch.save", "deepcopy", "copy"])
-def test_copies_keep_the_multipliers_and_the_counter(alm_class, how):
+def test_a_copy_is_a_working_alm_with_the_same_state(alm_class, how):
     x, alm = two_level(alm_class=alm_class)
     run(x, alm)
     kept = alm.shift("low") if alm_class is StagedALM else alm.multipliers("low")
@@ -176,7 +176,7 @@ MISMATCHES = {
 
 
 @pytest.mark.parametrize("case", MISMATCHES, ids=list(MISMATCHES))
-def test_a_checkpoint_of_another_problem_is_refused_and_changes_nothing(case):
+def test_a_checkpoint_of_another_problem_is_refused_before_any_write(case):
     x, alm = two_level()
     run(x, alm)
     changes, word = MISMATCHES[case]
@@ -300,7 +300,7 @@ def test_a_float64_residual_of_a_float32_block_is_not_overflowed():
 
 
 # ---------------------------------------------------------------- 11. schedules
-def test_a_schedule_must_return_a_number_and_its_errors_name_the_block():
+def test_a_bad_schedule_s_error_names_the_block():
     x = torch.zeros(1, requires_grad=True)
     with pytest.raises(ValueError, match=r"block 'a'.*'15'.*i=0"):
         HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: "15")],
@@ -319,7 +319,7 @@ def test_a_schedule_must_return_a_number_and_its_errors_name_the_block():
 
 
 # ---------------------------------------------------------------- found by a red team after the fixes above
-def test_a_copy_of_an_alm_with_a_scheduler_steps_its_own_parameters_and_pickles():
+def test_a_copy_of_an_alm_with_a_scheduler_steps_its_own_parameters():
     x = torch.ones(2, requires_grad=True)
     alm = HierarchicalALM(
         torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), shape=(2,))], method=IALM()
@@ -414,19 +414,19 @@ def test_an_outer_update_left_open_across_another_update_or_a_load_is_refused():
     assert alm.outer_iteration == 2
     u = alm.outer_update()  # prepared (checked), then another update commits before its writes run
     u.add(r)
-    write = u.prepare()
+    prepared = u.prepare()
     before = alm.multipliers("low").clone()
     alm.update_multipliers(residuals(x.detach() + 1))
     after = alm.multipliers("low").clone()
     with pytest.raises(RuntimeError, match="changed since this outer update began"):
-        write()
+        prepared.apply()
     assert alm.outer_iteration == 3 and torch.equal(alm.multipliers("low"), after) and not torch.equal(after, before)
     u = alm.outer_update()  # and writes run once
     u.add(r)
-    write = u.prepare()
-    write()
+    prepared = u.prepare()
+    prepared.apply()
     with pytest.raises(RuntimeError, match="changed"):
-        write()
+        prepared.apply()
     assert alm.outer_iteration == 4
 
 
@@ -436,8 +436,8 @@ def test_malformed_stage_ends_are_refused_before_anything_is_written():
     good = staged.state_dict()
     _y, fresh = two_level(alm_class=StagedALM)
     for ends in (["x"], [None], [99, 100], [2.7, 3], [2, 1], [0, 2]):
-        bad = {**good, "stages": {**good["stages"], "stage_ends": ends}}
-        with pytest.raises(ValueError, match="stage ends"):
+        bad = {**good, "method_state": {**good["method_state"], "ends": ends}}
+        with pytest.raises(ValueError, match=r"method_state\.ends"):
             fresh.load_state_dict(bad)
         assert fresh.outer_iteration == 0 and fresh.stage == 0
 
@@ -470,10 +470,10 @@ def test_a_custom_set_s_parameters_are_compared_whatever_their_type():
 
 def test_integer_schedules_that_outgrow_floats_name_the_block():
     x = torch.zeros(1, requires_grad=True)
-    with pytest.raises(ValueError, match=r"block 'a'.*i=1024"):
-        alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,),
-                              penalty=lambda i: 2**i)], check_schedules=False, method=IALM())  # fmt: skip
-        alm._problem.penalties_at(1024)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,),
+                          penalty=lambda i: 2**i)], check_schedules=False, method=IALM())  # fmt: skip
+    with pytest.raises(ValueError, match=r"block 'a'.*i=1024"):  # a load checks the penalty at its iteration
+        alm.load_state_dict({**alm.state_dict(), "outer_iteration": 1024})
     with pytest.warns(schedules.ScheduleWarning, match="'a'"):
         HierarchicalALM(
             torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), penalty=lambda i: 2**i)], method=IALM()
@@ -488,7 +488,7 @@ def test_a_failed_move_changes_nothing():
     assert alm.multipliers("low").device.type == "cpu"
 
 
-def test_malformed_checkpoint_entries_are_refused_and_change_nothing():
+def test_malformed_checkpoint_entries_are_refused_before_any_write():
     x, alm = two_level()
     run(x, alm)
     good = alm.state_dict()
@@ -528,7 +528,7 @@ def test_a_reload_reports_the_same_figures_as_before():
     assert other.report().block("a").shift_max == alm.report().block("a").shift_max == 0.99999999e-3
 
 
-def test_box_bounds_are_copied_and_objectives_must_be_scalars_and_shapes_tuples():
+def test_inputs_are_taken_by_value_in_checked_types():
     import numpy as np
 
     lower = torch.zeros(2)

@@ -21,7 +21,7 @@ def test_schedules_pickle():
         assert pickle.loads(pickle.dumps(s)) == s
 
 
-def test_defaults_follow_the_paper_and_generalize():
+def test_default_schedules_follow_the_paper_at_any_number_of_levels():
     (one,) = S.default_schedules(1)
     assert one(0) == one(100) == 15.0
     high, low = S.default_schedules(2)

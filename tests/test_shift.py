@@ -155,7 +155,7 @@ def test_the_printed_shift_interval_holds_the_exact_shift(case):
 
 @pytest.mark.parametrize("s", [1e-3, 1e3])
 @pytest.mark.parametrize("name", ["7", "5", "units", "nested-caps"])
-def test_residuals_and_tolerance_scaled_together_give_the_same_answer_and_statuses(name, s):
+def test_the_default_is_invariant_to_a_common_scale_of_residuals_with_tolerance(name, s):
     """The issue's units case read both verdicts inverted under the paper's IALM at s = 1e-3; here every status
     from update 10 on equals the unscaled run's, and the answers agree to 1e-8."""
     case = {c.name: c for c in [*CASES, *classes()]}[name]
@@ -167,7 +167,7 @@ def test_residuals_and_tolerance_scaled_together_give_the_same_answer_and_status
     assert statuses_from(case, base) == statuses_from(case, other)
 
 
-def test_the_paper_method_is_one_argument_away_and_reads_the_units_case_inverted():
+def test_the_default_reads_the_units_case_right_where_the_paper_method_does_not():
     """What the default fixes: the paper's IALM at 1e-3 units ends with both verdicts wrong (the issue's case 4);
     the default reads them right."""
     case = scaled({c.name: c for c in classes()}["units"], 1e-3)
@@ -206,9 +206,9 @@ def _adam_outer(x, alm, outer: int):
 
 def test_under_adam_an_infeasible_level_s_multipliers_stop_growing_once_its_shift_is_known():
     x, alm, norms, reports = _adam_run(30)
-    frozen = [i for i, (level, _, _) in enumerate(alm._state.freezes) if level == 1]
-    assert frozen, alm._state.freezes  # the floor's shift was frozen
-    at = alm._state.freezes[frozen[0]][1]
+    frozen = [i for i, (level, _, _) in enumerate(alm.method_state.freezes) if level == 1]
+    assert frozen, alm.method_state.freezes  # the floor's shift was frozen
+    at = alm.method_state.freezes[frozen[0]][1]
     assert at <= 20
     tail = norms[at + 2 :]
     assert max(tail) <= 1.05 * tail[0] + 1e-6, norms  # no growth after the freeze
@@ -231,7 +231,7 @@ def test_bad_settings_name_what_is_wrong():
             ShiftAware(**kw)
 
 
-def test_a_checkpoint_mid_run_resumes_exactly_and_another_method_s_is_refused():
+def test_a_mid_run_checkpoint_resumes_exactly_only_under_its_own_method():
     """Stop the Adam run at update 12 (mid-stage), load into a fresh ALM: the continued run equals the uninterrupted
     one, multipliers and the frozen levels included. An IALM's state dict is refused and changes nothing."""
     x, alm, _, _ = _adam_run(12)
@@ -251,7 +251,7 @@ def test_a_checkpoint_mid_run_resumes_exactly_and_another_method_s_is_refused():
     for n in ("cap", "floor"):
         assert torch.equal(alm.multipliers(n), other.multipliers(n))
     fields = lambda st: (st.freezes, st.phase, st.elastic, st.exact, st.stages.stage)  # noqa: E731
-    assert fields(other._state) == fields(alm._state)
+    assert fields(other.method_state) == fields(alm.method_state)
 
 
 def test_enlarged_projects_onto_the_set_within_its_radius_of_the_cone():
@@ -277,7 +277,7 @@ def test_an_update_without_gradients_is_said_in_the_default_s_own_words():
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
-def test_a_late_switch_to_exact_solves_starts_the_stages_again_and_reaches_the_answer():
+def test_a_late_switch_to_exact_solves_restarts_the_stages_from_the_top_level():
     """Case 7, the first 8 inner solves reported non-stationary (a gradient left at 1: the inexact regime freezes
     the levels with its 4% margin), then exact: the switch is said, the stages start again from the top level, and
     the run ends within 1e-6 of the answer. Before, the levels the inexact rules had frozen were kept: the answer
@@ -298,13 +298,13 @@ def test_a_late_switch_to_exact_solves_starts_the_stages_again_and_reaches_the_a
         with said if i == 8 else contextlib.nullcontext():
             alm.update_multipliers(residuals(case, x.detach()))
         if i == 7:
-            frozen_inexactly = alm._state.stages.stage
-    assert frozen_inexactly >= 1 and alm._state.exact  # level 0 frozen by the inexact rules, then the switch
-    assert [k for k, _, why in alm._state.freezes if why == "exact"] == [0, 1]
+            frozen_inexactly = alm.method_state.stages.stage
+    assert frozen_inexactly >= 1 and alm.method_state.exact  # level 0 frozen by the inexact rules, then the switch
+    assert [k for k, _, why in alm.method_state.freezes if why == "exact"] == [0, 1]
     assert float((x.detach() - torch.tensor(case.answer, dtype=F64)).norm()) <= 1e-6
 
 
-def test_repr_shows_the_method_and_the_penalties_in_force():
+def test_repr_shows_the_method_with_its_penalties_in_force():
     """Before, it showed the paper method's default schedules (Polynomial, Harmonic), which the default never uses."""
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.01), [

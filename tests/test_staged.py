@@ -196,7 +196,7 @@ def test_a_parameter_group_added_in_the_last_stage_does_not_break_the_pin():
     case = CASE["4"]
     alm, _ = run_staged(case, 10)
     x = alm.optimizer.param_groups[0]["params"][0]
-    scale = lambda: alm.state_dict()["stages"]["pin"]["scale"]  # noqa: E731
+    scale = lambda: alm.state_dict()["method_state"]["pin"]["scale"]  # noqa: E731
     before = scale()
     alm.optimizer.add_param_group({"params": [torch.zeros(2, dtype=F64, requires_grad=True)]})
     iterate(alm, case, x, 1, newton_solve)
@@ -206,7 +206,7 @@ def test_a_parameter_group_added_in_the_last_stage_does_not_break_the_pin():
 
 
 @pytest.mark.parametrize("seed", [1, 3, 4, 6, 8, 16, 17])
-def test_differential_ik_stacks_reach_1e_6_within_30_and_stay(seed):
+def test_differential_ik_stacks_converge_to_1e_6_within_30_outer_iterations(seed):
     """Joint limits | a 6-D task | a posture for a 7-joint arm (``problems.ik_case``; exact answers by cvxpy, level by
     level), 45 outer iterations. A stage's ALM contracts by about w/(w + gamma sigma^2), sigma the smallest singular
     value of the active constraints above: with the penalty held at 1e3 (``max_penalty=1e3``) and a pin that
@@ -218,7 +218,7 @@ def test_differential_ik_stacks_reach_1e_6_within_30_and_stay(seed):
     reaches_1e_6_and_stays(ik_case(seed), 45, within=30, shift_abs=1e-7)
 
 
-def test_ik_seed_11_is_near_degenerate_and_its_report_says_not_settled():
+def test_the_near_degenerate_ik_seed_11_is_reported_not_settled():
     """IK seed 11 stalls 0.29 from the exact answer (0.4 at 100 outer iterations). Its stack is not well conditioned
     although the smallest singular value of its active rows above the posture (the task and two limits, stacked)
     is 0.3: J's null direction leaves one active limit and runs almost along the other, so a point 0.28 from the
@@ -256,7 +256,7 @@ def test_a_pin_that_pushes_the_iterate_is_taken_back():
 
     case = ik_case(1)
     alm, xs = run_staged(case, 44, max_penalty=1e3)
-    pin = alm.state_dict()["stages"]["pin"]
+    pin = alm.state_dict()["method_state"]["pin"]
     assert alm.stage == 2 and pin is not None and pin["frozen"]
     errs = errors(case, xs)
     assert max(errs[40:]) <= 1e-6 and errs[-1] <= 1e-7, f"{errs[40:]}"
@@ -265,7 +265,7 @@ def test_a_pin_that_pushes_the_iterate_is_taken_back():
     assert alm.stage == 3 and max(errs[-10:]) <= 1e-8
 
 
-def test_a_slow_stage_raises_its_penalty_and_the_next_stage_starts_again_from_it():
+def test_a_slow_stage_raises_its_own_penalty():
     """IK seed 4: the posture stage's shifted constraints above miss by more than half of what they missed at the
     last update, so its penalty goes up by 10 per update (at most 1000x); the last stage starts again at 1e3. The
     raised penalty travels with the state dict, and a bad one is refused before anything is written."""
@@ -277,16 +277,16 @@ def test_a_slow_stage_raises_its_penalty_and_the_next_stage_starts_again_from_it
     while alm.penalty("b0") == 1e3:  # to the first raise: the calm window starts again there
         xs += iterate(alm, case, x, 1, newton_solve)
         assert alm.outer_iteration < 8
-    assert alm.stage == 2 and alm.state_dict()["stages"]["window"] == []
+    assert alm.stage == 2 and alm.state_dict()["method_state"]["progress"]["window"] == []
     xs += iterate(alm, case, x, 8 - alm.outer_iteration, newton_solve)
     assert alm.penalty("b0") > 1e4
     state = alm.state_dict()
-    assert state["stages"]["boost"] == alm.penalty("b0") / 1e3
+    assert state["method_state"]["boost"] == alm.penalty("b0") / 1e3
     x = xs[-1].clone().requires_grad_(True)
     other = StagedALM(torch.optim.SGD([x], lr=0.0), [ConstraintBlock(b.name, b.cone, priority=b.priority,
                       shape=b.shape, reduction="sum", dtype=F64) for b in alm.blocks])  # fmt: skip
-    bad = {**state, "stages": {**state["stages"], "boost": 1e4}}  # above max_penalty / penalty
-    with pytest.raises(ValueError, match=r"stage 2 penalty is 10000\.0 times penalty"):
+    bad = {**state, "method_state": {**state["method_state"], "boost": 1e4}}  # above max_penalty / penalty
+    with pytest.raises(ValueError, match=r"method_state\.boost must be in \[1, 1000\] at stage 2, got 10000\.0"):
         other.load_state_dict(bad)
     assert other.outer_iteration == 0 and other.penalty("b0") == 1e3
     other.load_state_dict(state)
@@ -305,7 +305,7 @@ def test_max_stage_iterations_forces_the_stages():
     assert alm.stage_ends == [1, 4]
 
 
-def test_report_says_which_level_is_infeasible_and_by_how_much():
+def test_the_report_gives_the_infeasible_level_s_shift():
     case = CASE["7"]
     alm, _ = run_staged(case, 15)
     rep = alm.report()
@@ -381,16 +381,17 @@ def test_a_bad_checkpoint_changes_nothing():
     alm, _ = run_staged(case, 8)
     before = (alm.stage, alm.stage_ends, alm.shift("b1"), alm.multipliers("b0"), alm.outer_iteration)
     state = alm.state_dict()
-    bad = {**state, "stages": {**state["stages"], "shifts": {"b0": torch.zeros(1), "b1": torch.full((2,), math.nan)}}}
+    shifts = {"b0": torch.zeros(1), "b1": torch.full((2,), math.nan)}
+    bad = {**state, "method_tables": {**state["method_tables"], "shifts": shifts}}
     with pytest.raises(ValueError, match=r"block 'b1'.*finite"):
         alm.load_state_dict(bad)
     with pytest.raises(ValueError, match="not a StagedALM state dict"):
-        alm.load_state_dict({k: v for k, v in state.items() if k != "stages"})
-    evidence = {**state["stages"]["evidence"], "missing": math.nan}  # (NaN would raise the penalty at every update)
-    with pytest.raises(ValueError, match=r"evidence is malformed.*missing"):
-        alm.load_state_dict({**state, "stages": {**state["stages"], "evidence": evidence}})
+        alm.load_state_dict({k: v for k, v in state.items() if k != "method_state"})
+    progress = {**state["method_state"]["progress"], "missing": math.nan}  # (NaN would raise the penalty every update)
+    with pytest.raises(ValueError, match=r"method_state\.progress\.missing must be >= 0 or inf, got nan"):
+        alm.load_state_dict({**state, "method_state": {**state["method_state"], "progress": progress}})
     with pytest.raises(ValueError, match="the last stage is never raised"):  # case 7 ran 8: in its last stage
-        alm.load_state_dict({**state, "stages": {**state["stages"], "boost": 10.0}})
+        alm.load_state_dict({**state, "method_state": {**state["method_state"], "boost": 10.0}})
     after = (alm.stage, alm.stage_ends, alm.shift("b1"), alm.multipliers("b0"), alm.outer_iteration)
     assert before[:2] == after[:2] and before[4] == after[4]
     assert torch.equal(before[2], after[2]) and torch.equal(before[3], after[3])
@@ -532,7 +533,7 @@ def test_a_stalled_solver_does_not_end_a_stage():
     assert alm.stage == 1 and alm.report().levels[1].status == "not settled"
 
 
-def test_without_gradients_stages_end_only_on_their_cap_and_say_so():
+def test_without_gradients_a_stage_ends_only_on_its_cap():
     x = torch.zeros(1, requires_grad=True)
     alm = StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Nonpositive(), 0, shape=(1,)),
                     ConstraintBlock("b", cones.Nonpositive(), 1, shape=(1,))], max_stage_iterations=3)  # fmt: skip
@@ -626,17 +627,17 @@ def test_with_minibatches_every_row_is_confirmed_before_its_stage_ends():
     for _ in range(2):
         resumed.update_multipliers({"hi": (5 * ones, second), "lo": empty})
     assert resumed.stage_ends == alm.stage_ends
-    evidence = {**state["stages"]["evidence"], "seen": {"hi": torch.ones(3, dtype=torch.bool)}}  # 3 of 4 rows
-    bad = {**state, "stages": {**state["stages"], "evidence": evidence}}
+    progress = {**state["method_state"]["progress"], "seen": {"hi": torch.ones(3, dtype=torch.bool)}}  # 3 of 4 rows
+    bad = {**state, "method_state": {**state["method_state"], "progress": progress}}
     fresh = StagedALM(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0), [
         ConstraintBlock("hi", cones.Nonpositive(), priority=0, shape=(4,), dtype=F64),
         ConstraintBlock("lo", cones.Nonpositive(), priority=1, shape=(4,), dtype=F64)])  # fmt: skip
-    with pytest.raises(ValueError, match="'seen' of 'hi' must be a bool tensor of one entry per row"):
+    with pytest.raises(ValueError, match=r"method_state\.progress\.seen\['hi'\] must be a bool tensor of one entry"):
         fresh.load_state_dict(bad)
     assert fresh.outer_iteration == 0 and fresh.stage == 0
 
 
-def test_a_stage_without_a_cap_that_never_settles_says_so_and_a_capped_one_says_how_far():
+def test_a_stage_that_never_settles_says_so_capped_or_not():
     """lr 0: the iterate never moves, stage 1 never settles. Without a cap: a warning after STALL_WARNING outer
     iterations (before, silence forever). With a cap: the stage ends, reads not settled, and ``capped`` gives the
     estimate's last change (0: it stopped moving) and the gradient's ratio (1: no progress at all)."""
@@ -685,7 +686,7 @@ def test_a_noisy_window_freezes_its_mean_with_its_spread():
     assert calm_window(snaps, 5, tol=1e-9, rtol=5e-3, missing=0.0) is None  # spread 0.02 > tau 0.01
 
 
-def test_a_trend_is_extrapolated_and_a_slow_or_stalled_one_is_not_calm():
+def test_the_calm_window_is_calm_only_near_an_extrapolated_limit():
     """s_k = 1 + 0.5^k: the geometric remainder of the last step is 0.5^k (hand-computed); a slow geometric approach
     whose remainder exceeds tau is not calm, though its window is narrow; a linear drift
     has no limit; a bit-identical window is a stalled solver, an all-zero one the least shift there is."""
@@ -757,17 +758,17 @@ def test_a_checkpoint_mid_window_resumes_exactly():
     assert 1 in full.calm, full.stage_ends  # ended on a calm window
     end = full.stage_ends[1]
     half, x_half = run(end - 2)
-    assert half.stage == 1 and len(half._state.progress.window) >= 2
+    assert half.stage == 1 and len(half.method_state.progress.window) >= 2
     resumed, _ = run(30 - (end - 2), (half.state_dict(), x_half))
     assert resumed.stage_ends == full.stage_ends and resumed.calm == full.calm
     assert torch.equal(resumed.shift("b1"), full.shift("b1"))
     assert float((full.shift("b1") - torch.tensor([2.0, 0.0], dtype=F64)).abs().max()) <= full.calm[1]
     state = half.state_dict()
-    state["stages"]["window"][0] = {"b1": torch.zeros(5, dtype=F64)}  # a table of 5 entries for a 2-row block
+    state["method_state"]["progress"]["window"][0] = {"b1": torch.zeros(5, dtype=F64)}  # 5 entries for 2 rows
     fresh, _ = run(0)
-    with pytest.raises(ValueError, match="window entries must give one estimate table per block"):
+    with pytest.raises(ValueError, match=r"method_state\.progress\.window\[0\] must give one estimate table per block"):
         fresh.load_state_dict(state)
-    assert fresh.outer_iteration == 0 and fresh.stage == 0 and not fresh._state.progress.window
+    assert fresh.outer_iteration == 0 and fresh.stage == 0 and not fresh.method_state.progress.window
 
 
 def test_a_calm_window_still_converging_freezes_its_newest_estimate_not_its_mean():

@@ -27,7 +27,7 @@ def first_correct(statuses: list[str], truth: str) -> int | None:
     return wrong[-1] + 2 if wrong[-1] + 1 < len(statuses) else None
 
 
-def test_limit_of_exact_series_and_of_a_constant_rate():
+def test_limit_is_exact_on_series_in_its_rates():
     xs = [1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125]
     assert limit([[x] for x in xs], [2 + x - 3 * x * x for x in xs]).value == pytest.approx(2.0, abs=1e-12)
     two = limit([[x, 1 / (i + 2)] for i, x in enumerate(xs)], [1 + 2 * x - 1 / (i + 2) for i, x in enumerate(xs)])
@@ -55,7 +55,7 @@ def test_decide_reads_the_three_regimes():
     assert decide([*to_zero[:-1], Point(12, (rates[-1],), math.nan, 0.0)], 1e-3)[0] == "unknown"
 
 
-def test_the_history_kept_is_bounded_and_covers_the_last_half():
+def test_the_history_kept_is_at_most_80_points_over_the_last_half():
     points: tuple[Point, ...] = ()
     for i in range(1, 100_001):
         points = keep((*points, Point(i, (1 / i,), 1.0, 1.0)))
@@ -102,7 +102,7 @@ def test_the_two_interval_problem_reads_right_from_iteration_8(T):
     assert reports[-1].levels[1].shift_limit == pytest.approx(T, rel=1e-3)
 
 
-def test_unknown_before_any_update_and_for_a_level_given_no_rows():
+def test_a_level_is_unknown_until_it_has_rows_at_an_update():
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
         ConstraintBlock("a", cones.Nonpositive(), priority=0, shape=(3,)),
@@ -130,7 +130,7 @@ def test_a_rate_that_barely_moves_is_not_traded_against_the_limit():
     assert limit([[v] for v in xs], [2 + 3 * v for v in xs]).value == pytest.approx(2.0, abs=1e-9)
 
 
-def test_a_single_level_has_no_rates_and_reads_whether_its_figures_stopped_changing():
+def test_a_single_level_is_decided_by_whether_its_figures_stopped_changing():
     """One level: no rates. The limit is the last value, its uncertainty the spread (a crash before this test)."""
     flat = [Point(i + 1, (), 0.2, 0.2) for i in range(10)]
     assert decide(flat, 1e-3)[0] == "infeasible" and limit([()] * 4, [0.2] * 4).value == pytest.approx(0.2)
@@ -221,11 +221,12 @@ def _histories(seq):
     alm, out = _fed([])[0], []
     for r in seq:
         _fed([r], alm)
-        out.append(alm._outer.history[0])
+        rows = alm.state_dict()["history"][0].tolist()  # the checkpoint's record: iteration, shift, violation, rates
+        out.append(tuple(Point(int(r[0]), tuple(r[3:]), r[1], r[2]) for r in rows))
     return out
 
 
-def test_verdicts_travel_with_the_state_dict_and_bad_ones_are_refused():
+def test_verdicts_travel_checked_with_the_state_dict():
     alm, statuses = _fed(NOISY[:15])
     state = alm.state_dict()
     assert state["verdicts"] == ["feasible", "infeasible"]

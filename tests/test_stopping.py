@@ -40,7 +40,7 @@ def test_the_test_certifies_the_value_gap_on_a_strongly_convex_quadratic():
             assert stop(i) == (gap <= eps)
 
 
-def test_grad_sq_norm_skips_parameters_without_gradients_and_keeps_half_precision_finite():
+def test_grad_sq_norm_counts_only_existing_gradients_without_overflow():
     a, b = torch.ones(2, requires_grad=True), torch.ones(3, requires_grad=True)
     a.grad = torch.tensor([3.0, 4.0])
     assert float(grad_sq_norm([a, b])) == 25.0

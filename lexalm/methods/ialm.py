@@ -3,49 +3,38 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
 
 import torch
 from torch import Tensor
 
 from .. import functional as F
-from ..method import Advance, View
+from ..method import Advance, Method, View
 from ..problem import Problem
 from ..report import RowStats
 from ..residuals import Rows
-from ..state import Decision
 from ..update import ChunkResult
 
 __all__ = ["IALM"]
 
 
-class IALM:
+class IALM(Method[None]):
     r"""Algorithm 1 of the paper, for any number of levels: each block's penalty from its schedule, and
 
     .. math:: \lambda^{i+1} = -\gamma_i\,\bigl(z - P_{\mathcal K}(z)\bigr), \qquad z = C(u^{i+1}) - \lambda^i/\gamma_i;
 
-    the levels' statuses from the history of their figures (:mod:`lexalm.status`). No state of its own.
+    the levels' statuses from the history of their figures (:mod:`lexalm.status`). No state of its own: every other
+    member is :class:`~lexalm.method.Method`'s default.
 
     Example:
         >>> from lexalm.methods import IALM
-        >>> IALM().key is None, IALM().tables
-        (True, ())
+        >>> IALM().initial(None) is None, IALM().tables, IALM().settings()
+        (True, (), None)
     """
 
     name = "IALM"
-    schedules = True
-    key = None
-    tables: tuple[str, ...] = ()
-    observes_steps = False
 
     def initial(self, problem: Problem) -> None:
         return None
-
-    def in_force(self, view: View, state: None, penalties: Mapping[str, float]) -> dict[str, float]:
-        return dict(penalties)
-
-    def objective_term(self, view: View, state: None, objective: Tensor) -> Tensor:
-        return objective
 
     def term(self, view: View, state: None, name: str, rows: Rows) -> Tensor:
         lam = view.tables.gather("multipliers", name, rows)
@@ -65,18 +54,6 @@ class IALM:
         self, view: View, state: None, results: Mapping[str, list[ChunkResult]], gradient: Tensor | None
     ) -> Advance[None]:
         return Advance(None)
-
-    def decisions(self, view: View, state: None) -> list[Decision]:
-        return view.outer.decisions(view.problem.levels, view.feasibility_tol)
-
-    def dump(self, state: None) -> dict[str, Any]:
-        return {}
-
-    def check_saved(self, view: View, saved: Mapping[str, Any], state_dict: Mapping[str, Any]) -> None:
-        return None
-
-    def to(self, state: None, device: torch.device) -> None:
-        return None
 
     def __repr__(self) -> str:
         return "IALM()"

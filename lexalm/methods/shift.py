@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -65,18 +65,19 @@ from torch import Tensor
 from .. import functional as F
 from .._checks import bounded_int, positive_finite
 from ..cones import ConvexSet, Enlarged, row_norms
-from ..method import Advance, View
+from ..method import Advance, Method, View
 from ..multipliers import Checked
 from ..problem import Problem
-from ..report import RowStats
-from ..residuals import Rows, table_shape
+from ..report import Freeze, MethodInfo, RowStats
+from ..residuals import Rows
 from ..state import Decision
 from ..tables import TablesView, Write
 from ..update import ChunkResult
 from ..weights import table_rows
 from .evidence import Calm, Notes, gradient_norm, largest, row_max_abs
+from .shift_state import ShiftState
 from .stage_state import Progress, StagedState
-from .stages import Stages
+from .stages import Stages, stage_phase
 
 __all__ = ["ShiftAware", "ShiftState"]
 
@@ -92,32 +93,7 @@ NO_GRADIENT = (
 )
 
 
-@dataclass(frozen=True)
-class ShiftState:
-    """:class:`ShiftAware`'s state, replaced whole at every update and load.
-
-    Attributes:
-        stages: The stages (the open level, the ends, the evidence and calm window, the calm spreads, and in the
-            exact regime the pin and the penalty raise), as :class:`~lexalm.methods.stages.Stages` keeps them.
-        exact: Whether the run has switched to the exact regime.
-        phase: The open level's phase in the inexact regime: ``"grow"`` (its multipliers updated) or ``"hold"``.
-        elastic: The levels frozen in the inexact regime (their constraints :class:`~lexalm.cones.Enlarged`).
-        hold: The open level's estimates at its held updates.
-        start: The multipliers of the levels above the open one when its stage began.
-        freezes: ``(level, outer iteration, why)`` of every freeze: ``"witness"``, ``"hold"``, ``"empty"``,
-            ``"exact"``.
-    """
-
-    stages: StagedState = field(default_factory=StagedState)
-    exact: bool = False
-    phase: str = "grow"
-    elastic: frozenset[int] = frozenset()
-    hold: tuple[Mapping[str, Tensor], ...] = ()
-    start: Mapping[str, Tensor] = field(default_factory=dict)
-    freezes: tuple[tuple[int, int, str], ...] = ()
-
-
-class ShiftAware:
+class ShiftAware(Method[ShiftState]):
     r"""Each level's least violation found top down, then the shifted problem (see the module text); the default
     method of :class:`~lexalm.HierarchicalALM`.
 
@@ -164,7 +140,6 @@ class ShiftAware:
 
     name = "ShiftAware"
     schedules = False
-    key = "shift_aware"
     tables = ("shifts", "estimates")
     observes_steps = True
     GRAD_TOL = 1e-6  # an inner solve this stationary (float64) switches to the exact regime
@@ -268,13 +243,22 @@ class ShiftAware:
                 return ChunkResult(rows.index, new.to(block.dtype), stats, estimate=estimate, gap=change)
         return self.stages(view).evaluate(view, state.stages, name, rows)
 
+    def info(self, view: View, state: ShiftState) -> MethodInfo:
+        """The regime, the open level and its phase (growing or held), and every freeze with when and why."""
+        levels, stage = len(view.problem.levels), state.stages.stage
+        freezes = tuple(Freeze(k, i, why) for k, i, why in state.freezes)
+        if state.exact:
+            phase = stage_phase(stage, levels)
+        elif stage >= levels:
+            phase = "every level frozen: the shifted problem, the objective minimized"
+        else:
+            doing = "held, the levels above catching up" if state.phase == "hold" else "updated"
+            phase = f"level {stage} open (its least violation being found, its multipliers {doing})"
+        regime = "exact" if state.exact else "inexact"
+        return MethodInfo(phase, stage if stage < levels else None, regime, freezes, self.name)
+
     def decisions(self, view: View, state: ShiftState) -> list[Decision]:
         return self.stages(view).decisions(view, state.stages)
-
-    def to(self, state: ShiftState, device: torch.device) -> ShiftState:
-        hold = tuple({n: t.to(device) for n, t in snap.items()} for snap in state.hold)
-        start = {n: t.to(device) for n, t in state.start.items()}
-        return replace(state, stages=state.stages.to(device), hold=hold, start=start)
 
     def _frozen_set(self, view: View, state: ShiftState, name: str, rows: Rows) -> ConvexSet:
         """A frozen level's set: its cone where it was frozen feasible (its shift 0: the enlarged set is the cone,
@@ -394,54 +378,6 @@ class ShiftAware:
         state = ShiftState(stages, False, "grow", state.elastic | {stage}, (), start,
                            (*state.freezes, (stage, i, why)))  # fmt: skip
         return state, [*writes, *frozen]
-
-    # ------------------------------------------------------------------ checkpoints
-    def dump(self, state: ShiftState) -> dict[str, Any]:
-        return {
-            "settings": self.settings(),
-            "stages": state.stages.dump(),
-            "exact": state.exact,
-            "phase": state.phase,
-            "elastic": sorted(state.elastic),
-            "hold": [{n: t.clone() for n, t in snap.items()} for snap in state.hold],
-            "start": {n: t.clone() for n, t in state.start.items()},
-            "freezes": [list(f) for f in state.freezes],
-        }
-
-    def check_saved(self, view: View, saved: Mapping[str, Any], state_dict: Mapping[str, Any]) -> ShiftState:
-        settings = saved.get("settings")
-        if settings != self.settings():
-            raise ValueError(f"the state dict's ShiftAware ran with other settings ({settings!r:.200}); this one has "
-                             f"{self.settings()}")  # fmt: skip
-        inner = saved.get("stages")
-        if not isinstance(inner, Mapping):
-            raise ValueError("not a ShiftAware state dict (no 'stages' in its entry)")
-        stages = self.stages(view).check_saved(view, {**inner, "settings": self.stages(view).settings()}, state_dict)
-        try:
-            exact, phase = bool(saved["exact"]), str(saved["phase"])
-            elastic = frozenset(int(k) for k in saved["elastic"])
-            hold, start = tuple(dict(s) for s in saved["hold"]), dict(saved["start"])
-            freezes = tuple((int(k), int(i), str(w)) for k, i, w in saved["freezes"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"state dict ShiftAware entry is malformed ({err!r})") from None
-        if phase not in ("grow", "hold") or any(not 0 <= k < stages.stage for k in elastic):
-            raise ValueError(f"state dict ShiftAware entry has phase {phase!r} and elastic levels {sorted(elastic)} "
-                             f"at stage {stages.stage}")  # fmt: skip
-        lams = state_dict.get("multipliers") if isinstance(state_dict.get("multipliers"), Mapping) else {}
-        for what, tables in (("start", [start]), ("hold", hold)):
-            for snap in tables:
-                if any(n not in view.problem.blocks or not isinstance(t, Tensor) or not isinstance(lams.get(n), Tensor)
-                       or t.numel() != lams[n].numel() for n, t in snap.items()):  # fmt: skip
-                    raise ValueError(f"state dict ShiftAware {what} tables must be shaped as the blocks' multipliers")
-        device = view.device
-        blocks = view.problem.blocks
-
-        def internal(n: str, t: Tensor) -> Tensor:
-            return t.to(device, blocks[n].dtype).reshape(table_shape(blocks[n], tuple(lams[n].shape))).clone()
-
-        hold = tuple({n: internal(n, t) for n, t in snap.items()} for snap in hold)
-        start = {n: internal(n, t) for n, t in start.items()}
-        return ShiftState(stages, exact, phase, elastic, hold, start, freezes)
 
 
 def unit(view: View) -> float:

@@ -42,7 +42,7 @@ later update with a stationary inner solve whose parameters moved by more than `
 :math:`T\nu` is added with :math:`T = 1, 2, 4, \dots` while its round-off stays below
 :data:`PIN_ROUNDOFF` of ``grad_tol``; where the parameters moved more after each of :data:`RISES`
 growths in a row, the pin pushes instead of holding: those growths are taken back and it grows
-no more. It pins the directions in which curved levels part (see the theory page).
+no more (:mod:`lexalm.methods.pin`). It pins the directions in which curved levels part (see the theory page).
 
 A stage contracts by about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular value
 of the active constraints above (a one-sided row counted only in the direction it blocks). After a
@@ -60,7 +60,6 @@ price of an :math:`O(\omega/w)` error in the shifts.
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import Any
@@ -69,30 +68,30 @@ import torch
 from torch import Tensor
 
 from .. import functional as F
-from .._checks import bounded_int, caller_level, finite_real, flag, positive_finite, positive_int
+from .._checks import bounded_int, finite_real, flag, positive_finite, positive_int
+from ..checkpoint import caps_setting
 from ..cones import row_norms
-from ..method import Advance, View
+from ..method import Advance, Method, View
 from ..multipliers import Checked
 from ..problem import Problem
-from ..report import RowStats
+from ..report import Freeze, MethodInfo, RowStats
 from ..residuals import Rows, table_shape
-from ..state import Decision
-from ..status import Limit, Status, decide
+from ..status import Decision, frozen_decisions
 from ..tables import TablesView, Write
 from ..update import ChunkResult
+from . import pin as pins
 from .evidence import Calm, Notes, calm_window, gradient_norm, largest, row_max_abs
-from .stage_state import Capped, Pin, Progress, StagedState
+from .pin import PIN_ROUNDOFF, RISES
+from .stage_state import Capped, Progress, StagedState
 
 __all__ = ["MAX_BOOST", "PIN_ROUNDOFF", "PROGRESS", "RISES", "STALL_WARNING", "Stages"]
 
-PIN_ROUNDOFF = 1e-2  # the pin grows while its round-off in the gradient stays below this part of grad_tol
 PROGRESS = 0.5  # a stationary update whose constraints above miss more than this part of the last raises the penalty
 MAX_BOOST = 1e3  # the default max_penalty, as a factor on ``penalty``
-RISES = 3  # growths in a row after which the parameters moved more: the pin pushes, its last growths are taken back
 STALL_WARNING = 50  # a stage without max_stage_iterations warns once after this many outer iterations
 
 
-class Stages:
+class Stages(Method[StagedState]):
     r"""The stages of :class:`StagedALM` as a method (:mod:`lexalm.method`; see the module text).
 
     Args:
@@ -146,8 +145,6 @@ class Stages:
     """
 
     name = "Stages"
-    schedules = True
-    key = "stages"
     tables = ("shifts", "estimates")
     observes_steps = True
 
@@ -181,20 +178,7 @@ class Stages:
             raise ValueError(f"objective_weight must be finite and >= 0, got {objective_weight!r}")
         self.tol, self.grad_tol = positive_finite(tol, "tol"), positive_finite(grad_tol, "grad_tol")
         self.window, self.rtol = bounded_int(window, "window", 3), positive_finite(rtol, "rtol")
-        bad = (f"max_stage_iterations must be a positive int, None or one of those per level, got "
-               f"{max_stage_iterations!r}")  # fmt: skip
-        if not (max_stage_iterations is None or isinstance(max_stage_iterations, int)) and (
-            not isinstance(max_stage_iterations, Sequence) or isinstance(max_stage_iterations, str)
-        ):
-            raise TypeError(bad)
-        caps = max_stage_iterations if isinstance(max_stage_iterations, Sequence) else [max_stage_iterations]
-        for cap in caps:
-            if cap is not None:
-                try:
-                    positive_int(cap, "max_stage_iterations")
-                except (TypeError, ValueError):
-                    raise ValueError(bad) from None
-        self.max_stage_iterations = max_stage_iterations
+        self.max_stage_iterations = _checked_caps(max_stage_iterations)
 
     def caps(self, levels: int) -> list[int | None]:
         """Each level's stage cap (``None``: none)."""
@@ -210,32 +194,21 @@ class Stages:
 
     def settings(self) -> dict[str, Any]:
         """What a state dict records of the settings (the evidence a stage gathered is only meaningful under them)."""
-        caps = self.max_stage_iterations
         return {"penalty": self.stage_penalty, "max_penalty": self.max_penalty, "distance_weight": self.distance_weight,
                 "objective_weight": self.objective_weight, "tol": self.tol, "grad_tol": self.grad_tol,
                 "window": self.window, "rtol": self.rtol, "raise_last": self.raise_last,
-                "max_stage_iterations": list(caps) if isinstance(caps, Sequence) else caps}  # fmt: skip
+                "max_stage_iterations": caps_setting(self.max_stage_iterations)}  # fmt: skip
 
-    def _check_settings(self, saved: object, levels: int) -> None:
-        """A state dict's settings against these: a difference is refused, naming it; none recorded (a state dict
-        of lexalm before 0.4) is said, since it cannot be checked."""
-        ours = self.settings()
-        if saved is None:
-            warnings.warn("the StagedALM state dict records no settings (written by an older lexalm): its stages "
-                          "continue under this StagedALM's settings, which cannot be checked against those it ran "
-                          "with", UserWarning, stacklevel=caller_level())  # fmt: skip
-            return
-        if not isinstance(saved, Mapping) or set(saved) != set(ours):
-            raise ValueError(f"state dict stage settings must give {sorted(ours)}, got {saved!r:.120}")
-        same = {"max_stage_iterations": lambda a, b: _per_level(a, levels) == _per_level(b, levels)}
-        differ = [f"{k} {saved[k]!r} there, {v!r} here" for k, v in ours.items()
-                  if not same.get(k, lambda a, b: a == b)(saved[k], v)]  # fmt: skip
-        if differ:
-            raise ValueError(
-                "the state dict's StagedALM ran with other settings: "
-                + "; ".join(differ)
-                + " (the stage's evidence was gathered under them; build the StagedALM with the same)"
-            )
+    def stages(self, view: View) -> Stages:
+        """The stages that run a :class:`StagedState` (its ``validate`` asks the loading method): these."""
+        return self
+
+    def boost_limit(self, stage: int, levels: int) -> tuple[float, str]:
+        """The most a stage's penalty may be raised, as a factor on ``penalty``, and why."""
+        if stage >= levels and not self.raise_last:
+            return 1.0, "the last stage is never raised"
+        top = self.max_penalty / self.stage_penalty
+        return top, f"max_penalty {self.max_penalty:g}, penalty {self.stage_penalty:g}"
 
     # ------------------------------------------------------------------ the method
     def initial(self, problem: Problem) -> StagedState:
@@ -293,12 +266,13 @@ class Stages:
         if state.stage == len(view.problem.levels):
             if state.pin is None:  # (the gradient is read only for the pin)
                 return Advance(state, tuple(writes))
-            progress, stationary = state.progress.stationary(self._gradient(view, gradient, notes), self.grad_tol)
-            pin, grown = self._grow_pin(view, tables, state.pin, stationary)
+            grad = gradient_norm(view, gradient, notes, NO_GRADIENT)
+            progress, stationary = state.progress.stationary(grad, self.grad_tol)
+            pin, grown = pins.grown(view, tables, state.pin, stationary, self.tol, self.grad_tol)
             boost = state.boost
             if self.raise_last and progress.grad is not None and progress.grad <= self.grad_tol:
                 missing = largest(c.gap for chunks in results.values() for c in chunks if c.gap is not None)
-                boost, progress = self._raised(view.problem, progress.missing, missing, boost), replace(
+                boost, progress = _raised(self, view.problem, progress.missing, missing, boost), replace(
                     progress, missing=missing)  # fmt: skip
             progress = replace(progress, warned=frozenset(notes.warned))
             state = replace(state, progress=progress, pin=pin, boost=boost)
@@ -323,37 +297,39 @@ class Stages:
         progress, given, full = state.progress.see({n: [(c.index, c.gap) for c in gaps[n]] for n in level}, shapes,
                                                    self.tol)  # fmt: skip
         empty = all(shape[0] == 0 for shape in shapes.values())  # nothing to find: the stage is over
-        progress, stationary = progress.stationary(self._gradient(view, gradient, notes), self.grad_tol)
-        pin, writes = self._grow_pin(view, tables, state.pin, stationary)
+        progress, stationary = progress.stationary(gradient_norm(view, gradient, notes, NO_GRADIENT), self.grad_tol)
+        pin, writes = pins.grown(view, tables, state.pin, stationary, self.tol, self.grad_tol)
         tables = tables.then(writes)
         boost = state.boost
         if stationary and given and not empty:
-            boost = self._raised(problem, progress.missing, missing, boost)
+            boost = _raised(self, problem, progress.missing, missing, boost)
             progress = replace(progress, missing=missing)
         evidence = empty or (given and progress.confirmed_all() and missing <= self.tol and stationary)
-        calm = None
-        if boost != state.boost:  # estimates at another penalty do not make a window with the next ones
-            progress = replace(progress, window=())
-        elif not empty and given and full:  # a window holds updates that gave every row
-            progress = progress.snap({n: tables.values("estimates", n) for n in level}, self.window)
-            if not evidence and not stationary:
-                calm = calm_window(progress.window, self.window, self.tol, self.rtol, missing)
+        progress, calm = self._windowed(progress, tables, level, boost != state.boost, not empty and given and full,
+                                        not evidence and not stationary, missing)  # fmt: skip
         cap = self.caps(len(problem.levels))[stage]
         ran = view.outer.iteration - (state.ends[-1] if state.ends else 0)
         if not evidence and cap is None and ran >= STALL_WARNING:
-            notes.once("stall", self._stalled(stage, ran, progress.last_change, missing))
+            notes.once("stall", _stalled(self, stage, ran, progress.last_change, missing))
         progress = replace(progress, warned=frozenset(notes.warned))
         state = replace(state, progress=progress, pin=pin, boost=boost)
         if evidence or calm is not None or (cap is not None and ran >= cap):
             return self._end_stage(view, tables, state, calm, evidence, empty, missing, writes)
         return state, writes
 
-    def _stalled(self, stage: int, ran: int, change: float, missing: float) -> str:
-        return (
-            f"{self.owner}: stage {stage} has not settled after {ran} outer iterations (the estimate's change "
-            f"{change:.3g}, the constraints above missing {missing:.3g}, tol {self.tol:g}); inexact inner solves "
-            f"never settle to tol: {self.advice}"
-        )
+    def _windowed(
+        self, progress: Progress, tables: TablesView, level: Sequence[str], raised: bool, full: bool, test: bool,
+        missing: float,
+    ) -> tuple[Progress, Calm | None]:  # fmt: skip
+        """The calm window after an update: emptied where the penalty was ``raised`` (estimates at another penalty
+        make no window with the next ones), else the level's estimates kept where the update gave every row
+        (``full``), and, where ``test`` (no other evidence), whether it is calm."""
+        if raised:
+            return replace(progress, window=()), None
+        if not full:
+            return progress, None
+        progress = progress.snap({n: tables.values("estimates", n) for n in level}, self.window)
+        return progress, calm_window(progress.window, self.window, self.tol, self.rtol, missing) if test else None
 
     def _end_stage(
         self,
@@ -386,229 +362,27 @@ class Stages:
         tables = tables.then(ended)
         pin = state.pin
         if evidence and not empty:
-            pin, pinned = self._pin_stage(view, tables, stage, level, pin)
+            pin, pinned = pins.made(view, tables, stage, level, self.distance_weight, self.objective_weight, pin)
             ended += pinned
         fresh = Progress(warned=progress.warned & {"gradients"})
         ends = (*state.ends, view.outer.iteration)
         return StagedState(stage + 1, ends, fresh, capped, calmed, pin), [*writes, *ended]
 
-    def _raised(self, problem: Problem, before: float, missing: float, boost: float) -> float:
-        r"""The stage's penalty factor after a stationary inner solve: where the shifted constraints above still miss
-        by more than ``tol`` and by more than :data:`PROGRESS` of what they missed at the stage's last such update, it
-        is multiplied by 10, up to ``max_penalty`` (and what every block's dtype holds): the ALM's rate on a stage is
-        about :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular value of the active constraints
-        above, so a slow stage needs a larger :math:`\gamma`."""
-        raised = min(10 * boost, self.max_penalty / self.stage_penalty)
-        if missing <= self.tol or missing <= PROGRESS * before or raised <= boost:
-            return boost
-        if any(self.stage_penalty * raised > torch.finfo(b.dtype).max for b in problem.blocks.values()):
-            return boost
-        return raised
-
-    def _pin_stage(
-        self, view: View, tables: TablesView, stage: int, level: Sequence[str], pin: Pin | None
-    ) -> tuple[Pin | None, list[Write]]:
-        r"""At the end of an exactly solved stage: the level's multipliers start at its distance gradient
-        :math:`-w\hat s`, and the multipliers of the levels down to it, a null combination there, become the pin
-        (only without the objective in the stage: with it, they cancel the objective's gradient, not each other)."""
-        writes = []
-        for name in level:
-            writes.append(Write.allocate("multipliers", name, tables.shape(name) or tables.shape(name, "shifts")))
-            writes.append(Write.rows("multipliers", name, None, -self.distance_weight * tables.values("shifts", name)))
-        if self.objective_weight != 0:
-            return pin, writes
-        tables = tables.then(writes)
-        values = {n: tables.values("multipliers", n) for n, k in view.problem.level_of.items() if k <= stage}
-        combination = {n: v.clone() for n, v in values.items() if v is not None and v.numel()}
-        return Pin(combination, 1.0, _copies(view.parameters())), writes
-
-    def _grow_pin(self, view: View, tables: TablesView, pin: Pin | None, stationary: bool) -> tuple[Pin | None, list]:
-        """Add the pin at its scale and double the scale, where the inner solve was stationary, the parameters moved
-        by more than ``tol`` since the last update, and the doubled pin's round-off in the gradient (its largest
-        entry times the dtype's eps) stays below :data:`PIN_ROUNDOFF` of ``grad_tol``. Where the parameters moved
-        more after each of :data:`RISES` growths in a row than before it, the pin pushes the iterate instead of
-        holding it (the combination is null only up to the stage's last gradient: on linear levels, whose pin adds
-        no curvature, that part grows with the scale): those growths are taken back and the pin grows no more."""
-        if pin is None:
-            return None, []
-        now, before, grown = _copies(view.parameters()), pin.params, pin.moved
-        pin = replace(pin, params=now, moved=None)  # (a growth is judged at the next update only)
-        if pin.frozen or not stationary or before is None or not pin.combination or [a.shape for a in now] != [
-                b.shape for b in before]:  # fmt: skip
-            return replace(pin, rises=0), []  # (parameters added or reshaped since the last update: not known)
-        moved = max((float((a - b).abs().max()) for a, b in zip(now, before, strict=True) if a.numel()), default=0.0)
-        rises = pin.rises + 1 if grown is not None and moved > grown else 0
-        if rises >= RISES:
-            taken = pin.scale * (1 - 0.5**RISES)  # the last RISES growths: scale/2 + scale/4 + ...
-            return replace(pin, scale=pin.scale * 0.5**RISES, frozen=True, rises=rises), _added(tables, pin, -taken)
-        pin = replace(pin, rises=rises)
-        size = max(float(v.abs().max()) * torch.finfo(v.dtype).eps for v in pin.combination.values())
-        if moved <= self.tol or 2 * pin.scale * size > PIN_ROUNDOFF * self.grad_tol:
-            return pin, []
-        return replace(pin, scale=2 * pin.scale, moved=moved), _added(tables, pin, pin.scale)
-
-    def _gradient(self, view: View, stepped: Tensor | None, notes: Notes) -> float | None:
-        return gradient_norm(view, stepped, notes, NO_GRADIENT)
+    def info(self, view: View, state: StagedState) -> MethodInfo:
+        """The stage in words, and each ended stage's freeze (why: settled to ``tol``, a calm window, or its cap)."""
+        freezes = tuple(Freeze(k, i, "cap" if k in state.capped else "calm" if k in state.calm else "settled")
+                        for k, i in enumerate(state.ends))  # fmt: skip
+        return MethodInfo(stage_phase(state.stage, len(view.problem.levels)),
+                          state.stage if state.stage < len(view.problem.levels) else None, "", freezes,
+                          self.name)  # fmt: skip
 
     def decisions(self, view: View, state: StagedState) -> list[Decision]:
-        """A level whose stage has ended has its frozen shift: infeasible if it is above ``feasibility_tol`` by more
-        than what the shifted constraint still misses, feasible if below by as much; a level whose stage has not
-        ended is not settled."""
-        out: list[Decision] = []
-        outer, tol = view.outer, view.feasibility_tol
-        for k, level in enumerate(view.problem.levels):
-            if outer.iteration == 0 or not outer.given(level):
-                out.append(decide((), tol))
-                continue
-            figures = [outer.figures[n].floats() for n in level]
-            now = Limit(max(f.shift_max for f in figures), math.inf)
-            if k >= state.stage:
-                out.append(("not settled", now, Limit(max(f.violation_max for f in figures), math.inf)))
-                continue
-            shifts = [view.tables.values("shifts", n) for n in level]
-            frozen = max((float(row_norms(s).max()) for s in shifts if s is not None and s.numel()), default=0.0)
-            if k in state.capped:  # frozen on the cap: how far it is from settled is not known
-                out.append(("not settled", Limit(frozen, math.inf), Limit(frozen, math.inf)))
-                continue
-            shift = Limit(frozen, max(abs(now.value - frozen), state.calm.get(k, 0.0)))
-            status: Status = "infeasible" if shift.lower > tol else (
-                "feasible" if shift.upper <= tol else "not settled")  # fmt: skip
-            out.append((status, shift, shift))
-        return out
-
-    def to(self, state: StagedState, device: torch.device) -> StagedState:
-        return state.to(device)
-
-    # ------------------------------------------------------------------ checkpoints
-    def dump(self, state: StagedState) -> dict[str, Any]:
-        """The settings, the stage, its history and evidence (the shift and estimate tables are the ALM's to add)."""
-        return {"settings": self.settings(), **state.dump()}
-
-    def check_saved(self, view: View, saved: Mapping[str, Any], state_dict: Mapping[str, Any]) -> StagedState:
-        """The stage part of a state dict, checked (the multipliers were checked before it)."""
-        levels = len(view.problem.levels)
-        if not {"stage", "stage_ends"} <= set(saved):
-            raise ValueError("not a StagedALM state dict (no complete 'stages' entry)")
-        self._check_settings(saved.get("settings"), levels)
-        stage, ends = saved["stage"], saved["stage_ends"]
-        stage = bounded_int(stage, "state dict stage", 0, levels)
-        if not isinstance(ends, (list, tuple)) or len(ends) != stage:
-            raise ValueError(f"state dict has stage ends {ends!r} for stage {stage} (one per finished stage)")
-        i = state_dict.get("outer_iteration")
-        if (
-            not all(isinstance(e, int) and not isinstance(e, bool) for e in ends)
-            or list(ends) != sorted(ends)
-            or (ends and (ends[0] < 1 or not isinstance(i, int) or ends[-1] > i))
-        ):
-            raise ValueError(f"state dict stage ends {list(ends)} must be increasing ints in [1, {i}]")
-        progress, capped, calm = self._checked_evidence(view, saved, state_dict, stage)
-        pin = self._checked_pin(view, saved.get("pin"), state_dict, stage)
-        boost = saved.get("boost", 1.0)  # (absent in older state dicts: none raised)
-        top = self.max_penalty / self.stage_penalty if stage < levels or self.raise_last else 1.0
-        if isinstance(boost, bool) or not isinstance(boost, (int, float)) or not 1 <= boost <= top:
-            raise ValueError(
-                f"the state dict's stage {stage} penalty is {boost!r} times penalty; this StagedALM "
-                f"allows 1 to {top:g} there (max_penalty {self.max_penalty:g}, penalty "
-                f"{self.stage_penalty:g}{'' if self.raise_last else '; the last stage is never raised'})"
-            )
-        return StagedState(stage, tuple(ends), progress, capped, calm, pin, float(boost))
-
-    def _checked_pin(self, view: View, saved: object, state_dict: Mapping[str, Any], stage: int) -> Pin | None:
-        """The pin from a state dict (absent in older ones: none): tables shaped as the multipliers of blocks of
-        ended stages, a scale >= 1, and the parameters at the last update (shaped as the optimizer's)."""
-        if saved is None:
-            return None
-        try:
-            combination, scale = dict(saved["combination"]), float(saved["scale"])  # type: ignore[index]
-            params = saved.get("params")  # type: ignore[union-attr]
-            moved, rises = saved.get("moved"), int(saved.get("rises", 0))  # type: ignore[union-attr]
-            moved = None if moved is None else float(moved)
-            frozen = saved.get("frozen", False)  # type: ignore[union-attr]
-        except (TypeError, ValueError, KeyError, AttributeError) as err:
-            raise ValueError(f"state dict stage pin is malformed ({err!r})") from None
-        mine = view.parameters()
-        if params is not None and (
-            not isinstance(params, (list, tuple))
-            or len(params) != len(mine)
-            or any(not isinstance(t, Tensor) or t.shape != p.shape for t, p in zip(params, mine, strict=False))
-        ):
-            raise ValueError(f"state dict stage pin parameters must be {len(mine)} tensors shaped as the optimizer's "
-                             "parameters")  # fmt: skip
-        if not (math.isfinite(scale) and scale >= 1):
-            raise ValueError(f"state dict stage pin scale must be finite and >= 1, got {scale!r}")
-        if not ((moved is None or moved >= 0) and rises >= 0 and isinstance(frozen, bool)):
-            raise ValueError(f"state dict stage pin has moved {moved!r}, rises {rises!r}, frozen {frozen!r}: want "
-                             "None or a number >= 0, an int >= 0 and a bool")  # fmt: skip
-        multipliers, out, problem = state_dict.get("multipliers"), {}, view.problem
-        for n, t in combination.items():
-            lam = multipliers.get(n) if isinstance(multipliers, Mapping) else None
-            if n not in problem.blocks or problem.level_of[n] >= stage or not isinstance(t, Tensor) or \
-                    not t.is_floating_point() or not bool(torch.isfinite(t).all()) or \
-                    not isinstance(lam, Tensor) or t.numel() != lam.numel():  # fmt: skip
-                raise ValueError(f"state dict stage pin entry {n!r} must be a finite tensor shaped as the multipliers "
-                                 f"of a block whose stage has ended (before stage {stage})")  # fmt: skip
-            out[n] = t.to(view.device, problem.blocks[n].dtype).clone()
-        kept = None if params is None else tuple(t.detach().to(p.device, p.dtype).clone() for t, p in zip(params, mine))
-        return Pin(out, scale, kept, moved, frozen, rises)
-
-    def _checked_window(
-        self,
-        view: View,
-        masks: Mapping[str, Mapping[str, Any]],
-        window: list,
-        state_dict: Mapping[str, Any],
-        stage: int,
-    ) -> tuple[Mapping[str, Tensor], ...]:
-        """The rows-seen and confirmed masks checked against the saved multipliers' rows, and the calm window's
-        estimate tables, as the estimates table keeps them."""
-        problem = view.problem
-        level = set(problem.levels[stage]) if stage < len(problem.levels) else set()
-        multipliers = state_dict.get("multipliers")
-        lams = {n: multipliers.get(n) if isinstance(multipliers, Mapping) else None for n in level}
-        for key, saved in masks.items():
-            for n, mask in saved.items():
-                lam = lams.get(n)
-                rows = table_shape(problem.blocks[n], tuple(lam.shape))[0] if isinstance(lam, Tensor) else None
-                if n not in level or not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.shape != (rows,):
-                    raise ValueError(
-                        f"state dict stage evidence {key!r} of {n!r} must be a bool tensor of one entry per row of a "
-                        f"block of stage {stage}'s level, got {mask!r:.80}"
-                    )
-        for snap in window:
-            if set(snap) != level or any(not isinstance(t, Tensor) or not isinstance(lams[n], Tensor)
-                                         or t.numel() != lams[n].numel() for n, t in snap.items()):  # fmt: skip
-                raise ValueError(f"state dict stage window entries must give one estimate table per block of stage "
-                                 f"{stage}'s level ({sorted(level)}), shaped as its multipliers")  # fmt: skip
-        return tuple({n: t.to(view.device, problem.blocks[n].dtype).reshape(
-            table_shape(problem.blocks[n], tuple(lams[n].shape))).clone() for n, t in snap.items()}  # type: ignore
-            for snap in window)  # fmt: skip
-
-    def _checked_evidence(
-        self, view: View, stages: Mapping[str, Any], state_dict: Mapping[str, Any], stage: int
-    ) -> tuple[Progress, dict[int, Capped], dict[int, float]]:
-        """The stage's evidence, the capped and the calm-ended stages from a state dict (absent before lexalm 0.2:
-        none; no confirmed rows before 0.2.1: every row is confirmed again; no window before 0.3: it starts again)."""
-        ev, capped = stages.get("evidence", {}), stages.get("capped", {})
-        try:
-            calm = {int(k): float(v) for k, v in dict(stages.get("calm", {})).items()}
-            window = [dict(snap) for snap in stages.get("window", [])]
-            masks = {key: {str(n): m for n, m in dict(ev.get(key, {})).items()} for key in ("seen", "confirmed")}
-            grad, grad_max = ev.get("grad"), float(ev.get("grad_max", 0.0))
-            last_change = float(ev.get("last_change", math.inf))
-            warned = frozenset(str(w) for w in ev.get("warned", []))
-            missing = float(ev.get("missing", math.inf))
-            if not missing >= 0:
-                raise ValueError(f"missing must be >= 0 or inf, got {missing!r}")
-            caps = {int(k): Capped(float(v[0]), float(v[1])) for k, v in dict(capped).items()}
-        except (TypeError, ValueError, AttributeError) as err:
-            raise ValueError(f"state dict stage evidence is malformed ({err})") from None
-        for what, levels in (("capped", caps), ("calm", calm)):
-            if any(not 0 <= k < stage for k in levels):
-                raise ValueError(f"state dict marks levels {sorted(levels)} {what}; stages before {stage} have ended")
-        snaps = self._checked_window(view, masks, window, state_dict, stage)
-        seen, confirmed = ({n: m.cpu().clone() for n, m in masks[key].items()} for key in ("seen", "confirmed"))
-        grad = None if grad is None else float(grad)
-        return Progress(seen, confirmed, grad, grad_max, last_change, warned, snaps, missing), caps, calm
+        """The status rule of frozen shifts (:func:`lexalm.status.frozen_decisions`), each frozen level read by its
+        largest frozen row shift."""
+        levels = view.problem.levels
+        frozen = [_largest_row(view.tables, level) for level in levels[: state.stage]]
+        return frozen_decisions(view.outer, levels, state.stage, frozen, state.calm, state.capped,
+                                view.feasibility_tol)  # fmt: skip
 
 
 NO_GRADIENT = (
@@ -618,19 +392,52 @@ NO_GRADIENT = (
 )
 
 
-def _per_level(caps: object, levels: int) -> object:
-    """Stage caps as one per level (a single value stands for every level)."""
-    return list(caps) if isinstance(caps, (list, tuple)) else [caps] * levels
+def _raised(stages: Stages, problem: Problem, before: float, missing: float, boost: float) -> float:
+    r"""A stage's penalty factor after a stationary inner solve: where the shifted constraints above still miss by
+    more than ``tol`` and by more than :data:`PROGRESS` of what they missed at the stage's last such update, it is
+    multiplied by 10, up to ``max_penalty`` (and what every block's dtype holds): the ALM's rate on a stage is about
+    :math:`w/(w+\gamma\sigma^2)`, :math:`\sigma` the smallest singular value of the active constraints above, so a
+    slow stage needs a larger :math:`\gamma`."""
+    raised = min(10 * boost, stages.max_penalty / stages.stage_penalty)
+    if missing <= stages.tol or missing <= PROGRESS * before or raised <= boost:
+        return boost
+    if any(stages.stage_penalty * raised > torch.finfo(b.dtype).max for b in problem.blocks.values()):
+        return boost
+    return raised
 
 
-def _copies(params: Sequence[Tensor]) -> tuple[Tensor, ...]:
-    return tuple(p.detach().clone() for p in params)
+def _stalled(stages: Stages, stage: int, ran: int, change: float, missing: float) -> str:
+    return (
+        f"{stages.owner}: stage {stage} has not settled after {ran} outer iterations (the estimate's change "
+        f"{change:.3g}, the constraints above missing {missing:.3g}, tol {stages.tol:g}); inexact inner solves "
+        f"never settle to tol: {stages.advice}"
+    )
 
 
-def _added(tables: TablesView, pin: Pin, scale: float) -> list[Write]:
-    """The writes that add ``scale`` times the pin's combination to the multipliers."""
-    out = []
-    for name, v in pin.combination.items():
-        values = tables.values("multipliers", name)
-        out.append(Write.rows("multipliers", name, None, values + scale * v.reshape(values.shape)))  # type: ignore
-    return out
+def _checked_caps(caps: object) -> int | Sequence[int | None] | None:
+    """``max_stage_iterations`` checked: a positive int, ``None``, or one of those per level."""
+    bad = f"max_stage_iterations must be a positive int, None or one of those per level, got {caps!r}"
+    if not (caps is None or isinstance(caps, int)) and (not isinstance(caps, Sequence) or isinstance(caps, str)):
+        raise TypeError(bad)
+    for cap in caps if isinstance(caps, Sequence) else [caps]:
+        if cap is not None:
+            try:
+                positive_int(cap, "max_stage_iterations")
+            except (TypeError, ValueError):
+                raise ValueError(bad) from None
+    return caps  # type: ignore[return-value]
+
+
+def _largest_row(tables: TablesView, level: Sequence[str]) -> float:
+    """The largest row norm of a frozen level's shifts (0 for none)."""
+    shifts = [tables.values("shifts", n) for n in level]
+    return max((float(row_norms(s).max()) for s in shifts if s is not None and s.numel()), default=0.0)
+
+
+def stage_phase(stage: int, levels: int) -> str:
+    """A stage in words: which level's least violation is being found, or the shifted problem."""
+    if stage >= levels:
+        return f"stage {stage}: the shifted problem (every level's shift frozen), the objective minimized"
+    above = f", levels 0-{stage - 1} held to their frozen shifts" if stage > 1 else (
+        ", level 0 held to its frozen shift" if stage == 1 else "")  # fmt: skip
+    return f"stage {stage}: level {stage}'s least violation being found{above}"

@@ -25,7 +25,7 @@ def fit(epochs, ckpt=None, save=None):
     return model, model.optimizers().optimizer
 
 
-def test_configure_optimizers_returns_the_alm_and_outer_updates_happen():
+def test_lightning_fit_runs_the_alm_s_outer_updates():
     model, alm = fit(25)  # 100 steps
     assert isinstance(alm, HierarchicalALM) and alm.outer_iteration == 100 // model.inner
     assert alm.multipliers("cap").abs().max() > 0  # the caps bind: the test can fail

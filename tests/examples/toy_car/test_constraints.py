@@ -10,7 +10,7 @@ def test_total_acceleration_by_hand():
     assert torch.allclose(r, torch.tensor([-1.6875]))
 
 
-def test_braking_bound_by_hand_and_clip():
+def test_braking_constraint_matches_hand_computed_values():
     cfg = ConstraintConfig()
     v, d = torch.tensor([2.0, 2.0, 0.0, 1.0]), torch.tensor([0.8, 0.1, 0.5, -0.2])
     # 4 / 1.6 = 2.5; 4 / 0.2 = 20 -> clipped to 4; v = 0 -> 0; d <= 0 -> floored -> clipped

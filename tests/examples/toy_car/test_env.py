@@ -24,7 +24,7 @@ def test_one_step_against_closed_form():
     assert bicycle_step(torch.tensor([[0, 0, 0, 0.05]]), torch.tensor([[-3.0, 0.0]]), dt, L)[0, 3] == 0  # v >= 0
 
 
-def test_step_through_the_env_matches_dynamics_and_straight_line():
+def test_the_env_steps_by_the_bicycle_dynamics():
     env = ToyCarEnv(EnvConfig(event_probability=0.0), batch_size=3, max_steps=40, seed=1)
     td = env.reset()
     s0 = td["state"].clone()
@@ -46,7 +46,7 @@ def test_step_through_the_env_matches_dynamics_and_straight_line():
     assert torch.allclose(ro["next", "lateral"][0, :, 0], torch.full((40,), -0.4), atol=1e-5)
 
 
-def test_reset_distribution_and_seeding():
+def test_reset_draws_seeded_states_from_the_configured_distribution():
     cfg = EnvConfig()
     a, b = ToyCarEnv(cfg, batch_size=4000, seed=3).reset(), ToyCarEnv(cfg, batch_size=4000, seed=3).reset()
     assert torch.equal(a["state"], b["state"])
@@ -66,7 +66,7 @@ def test_partial_reset_keeps_other_rows():
     assert torch.equal(after["state"][1:], nxt["state"][1:]) and after["step_count"][0] == 0
 
 
-def test_pedestrian_appears_collides_and_collision_is_sticky():
+def test_a_car_that_never_brakes_hits_the_pedestrian_for_good():
     cfg = EnvConfig(event_probability=1.0)
     env = ToyCarEnv(cfg, batch_size=1, max_steps=400, seed=0)
     # drive the outer lane at 2 m/s with a simple lane keeper, never braking
@@ -90,7 +90,7 @@ def test_pedestrian_appears_collides_and_collision_is_sticky():
     assert not ro["next", "offroad"].any()
 
 
-def test_collision_geometry_and_free_distance():
+def test_collision_geometry_matches_hand_computed_distances():
     cfg = EnvConfig()
     ped = (1.0, 0.0)
     front = cfg.wheelbase + cfg.front_overhang  # 0.375 ahead of the rear axle

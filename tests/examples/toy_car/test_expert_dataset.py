@@ -13,7 +13,7 @@ QUICK = preset("quick")
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_expert_collision_rate_in_band_and_the_conflict_is_real(seed):
+def test_the_expert_reproduces_the_paper_s_conflict(seed):
     ro = rollout(Expert(QUICK.expert, QUICK.env, seed=seed + 1), QUICK, seed)  # 2000 rollouts of 13 s
     m = metrics(ro, QUICK)
     assert 0.15 <= m["collision_rate"] <= 0.21  # the paper's 18% +- 3%
@@ -34,7 +34,7 @@ def test_expert_brakes_with_zero_steering_while_visible():
     assert ((a[moving] >= -3.0) & (a[moving] <= -2.0)).all()
 
 
-def test_dataset_round_trip_layout_and_cache(tmp_path):
+def test_load_or_generate_gives_the_same_dataset_from_cache_or_seed(tmp_path):
     cfg = preset("tiny")
     root = tmp_path / "ds"
     td = load_or_generate(cfg, root, 6, seed=3)

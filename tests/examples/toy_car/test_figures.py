@@ -34,12 +34,12 @@ def history(outer: int) -> list[dict]:
             for i in range(1, outer + 1)]  # fmt: skip
 
 
-def test_the_run_caption_names_the_preset_and_seed():
+def test_the_run_caption_names_preset_seed_precision():
     assert CAPTION == "preset tiny, seed 3, fp32"
     assert figures.run_caption("quick", 0, "bf16", ["outer=45"]) == "preset quick, seed 0, bf16, --set outer=45"
 
 
-def test_every_figure_of_a_run_says_its_preset_and_seed(runs, tmp_path):
+def test_every_figure_of_a_run_carries_the_run_caption(runs, tmp_path):
     demos, ros = runs
     made = [
         figures.environment(ros["expert"], ros["hierarchical"], demos, TINY, tmp_path / "1.png", caption=CAPTION),
@@ -52,7 +52,7 @@ def test_every_figure_of_a_run_says_its_preset_and_seed(runs, tmp_path):
         assert (tmp_path / f"{k}.png").stat().st_size > 10_000
 
 
-def test_fig1_legends_the_expert_bundle_and_shows_the_direction_of_travel(runs, tmp_path):
+def test_fig1_shows_the_direction_the_car_drives(runs, tmp_path):
     demos, ros = runs
     fig = figures.environment(ros["expert"], ros["hierarchical"], demos, TINY, tmp_path / "fig1.png")
     left, right = fig.axes
@@ -89,7 +89,7 @@ def run(seed, preset_name="quick", precision="fp32"):
     return {"seed": seed, "preset": preset_name, "train": {"precision": precision}, "methods": methods}
 
 
-def test_the_table_figure_says_its_seeds_and_preset(tmp_path):
+def test_captions_of_several_runs_name_the_runs_they_summarize(tmp_path):
     fig = figures.table_figure([run(s) for s in range(8)], tmp_path / "t.png", "Table I")
     assert fig.get_suptitle() == "preset quick, seeds 0–7, fp32"
     assert figures.runs_caption([run(1, "paper")]) == "preset paper, seed 1, fp32"

@@ -52,7 +52,7 @@ def test_resume_refuses_a_checkpoint_of_another_run(tmp_path, data, method, cfg,
     assert ckpt.read_bytes() == before
 
 
-def test_resume_may_add_outer_iterations_and_records_them(tmp_path, data):
+def test_a_resume_may_extend_the_run_s_outer_iterations(tmp_path, data):
     ckpt = tmp_path / "ckpt.pt"
     train("hierarchical", data, TINY, seed=0, ckpt=ckpt, progress=False)
     longer = with_train(TINY, outer=TINY.train.outer + 1)
@@ -73,7 +73,7 @@ def test_cli_records_the_configuration_of_a_resumed_run_only_if_it_matches(tmp_p
 
 # ---------------------------------------------------------------- 8. unreadable checkpoints
 @pytest.mark.parametrize("content", [b"", b"\x00\x01garbage" * 10, "truncated"], ids=["empty", "random", "truncated"])
-def test_resume_over_an_unreadable_checkpoint_names_the_file_and_what_to_do(tmp_path, data, content):
+def test_an_unreadable_checkpoint_s_error_names_the_file_with_a_fix(tmp_path, data, content):
     ckpt = tmp_path / "ckpt.pt"
     if content == "truncated":
         train("hierarchical", data, TINY, seed=0, ckpt=ckpt, progress=False)
@@ -93,7 +93,7 @@ def test_a_second_run_into_the_same_out_is_refused_while_the_first_holds_it(tmp_
     assert not list(tmp_path.rglob("*.tmp")), "a temporary file was left behind"
 
 
-def test_the_refusal_explains_the_lock_and_a_killed_run_leaves_none(tmp_path):
+def test_the_lock_refusal_truly_says_a_killed_run_frees_the_lock(tmp_path):
     """The message names the lock file and says what a user finding it needs to know; and what it says holds: a
     run killed with SIGKILL (no cleanup) leaves the file but not the lock, so the next run proceeds."""
     import signal

@@ -118,7 +118,7 @@ def run_cli(out, *flags: str):
     return done.returncode, done.stderr.decode()
 
 
-def test_progress_is_a_line_log_when_stderr_is_not_a_terminal_and_a_bar_on_request(tmp_path):
+def test_progress_is_a_line_log_off_a_terminal_unless_a_bar_is_asked_for(tmp_path):
     """As tqdm users expect: a log file gets one line per outer iteration, no carriage-return frames; ``--progress``
     forces the bar, ``--no-progress`` the lines, and the two together are refused."""
     code, err = run_cli(tmp_path)
@@ -152,7 +152,7 @@ def test_summarize_reads_results(tmp_path, capsys):
     assert (tmp_path / "table.png").stat().st_size > 10_000
 
 
-def test_summarize_merges_the_runs_of_a_seed_and_refuses_conflicts(tmp_path, capsys):
+def test_summarize_merges_only_consistent_runs_of_a_seed(tmp_path, capsys):
     import pytest
 
     from examples.toy_car.summarize import main as summarize
@@ -194,7 +194,7 @@ def test_summarize_merges_the_runs_of_a_seed_and_refuses_conflicts(tmp_path, cap
             summarize([str(paths[0]), str(bad)])
 
 
-def test_stratified_sampling_and_schedules_train_and_bad_names_fail(tmp_path):
+def test_each_training_option_name_selects_its_setting(tmp_path):
     import pytest
 
     from examples.toy_car.train import HIERARCHICAL_SCHEDULES, SCHEDULES

@@ -1,0 +1,112 @@
+"""The two phases of an outer update and of a load: prepare (every check, nothing written), then apply (the writes).
+
+The case is the OuterUpdate example's: one Nonpositive block of 4 rows, penalty 1, the paper's method, whose update
+is λ ← min(0, λ - γ r) (the projection onto -K° = R_-), so residuals r = (1, 2, 3, -1) from λ = 0 give
+λ = (-1, -2, -3, 0) by hand.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, OuterUpdate, cones
+from lexalm.update import PreparedLoad, PreparedUpdate
+
+R = torch.tensor([1.0, 2.0, 3.0, -1.0])
+
+
+def _alm() -> HierarchicalALM:
+    x = torch.zeros(1, requires_grad=True)
+    block = ConstraintBlock("r", cones.Nonpositive(), shape=(4,), penalty=1.0, reduction="sum")
+    return HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block], method=IALM())
+
+
+def _state(alm: HierarchicalALM) -> tuple[int, list[float]]:
+    return alm.outer_iteration, alm.multipliers("r").tolist()
+
+
+class Recording:
+    """A host that hands every call on to an ALM and records the names of the host members called."""
+
+    def __init__(self, alm: HierarchicalALM) -> None:
+        self.alm, self.calls = alm, []
+
+    def __getattr__(self, name: str):
+        self.calls.append(name)
+        return getattr(self.alm, name)
+
+
+def test_an_update_goes_through_the_host_writing_only_at_apply():
+    alm = _alm()
+    host = Recording(alm)
+    update = OuterUpdate(host)
+    update.add({"r": (R[:2], torch.tensor([0, 1]))})
+    update.add({"r": (R[2:], torch.tensor([2, 3]))})
+    prepared = update.prepare()
+    assert isinstance(prepared, PreparedUpdate) and prepared.plan.version == alm.host_version
+    assert "host_write" not in host.calls and host.calls.count("host_plan") == 1
+    assert host.calls.count("host_evaluate") == 2  # one per chunk, as it is added
+    assert _state(alm) == (0, [0.0, 0.0, 0.0, 0.0])  # prepared: nothing written
+    assert prepared.apply() == []  # (the paper's method gives no warnings)
+    assert host.calls[-1] == "host_write" and host.calls.count("host_write") == 1
+    assert _state(alm) == (1, [-1.0, -2.0, -3.0, -0.0])
+
+
+def test_a_prepared_update_is_refused_once_the_alm_changed():
+    alm = _alm()
+    update = alm.outer_update()
+    update.add({"r": R})
+    prepared = update.prepare()
+    alm.update_multipliers({"r": torch.ones(4)})  # another update commits first: λ = min(0, -1) each
+    with pytest.raises(RuntimeError, match=r"changed since this outer update began.*nothing was written"):
+        prepared.apply()
+    assert _state(alm) == (1, [-1.0, -1.0, -1.0, -1.0])
+    with pytest.raises(RuntimeError, match="this outer update is closed"):
+        update.prepare()  # (prepare closed it)
+    again = alm.outer_update()
+    again.add({"r": R})
+    prepared = again.prepare()
+    prepared.apply()  # λ = min(0, -1 - r)
+    assert _state(alm) == (2, [-2.0, -3.0, -4.0, -0.0])
+    with pytest.raises(RuntimeError, match="changed since this outer update began"):
+        prepared.apply()  # once only
+    assert _state(alm) == (2, [-2.0, -3.0, -4.0, -0.0])
+
+
+def _hooked() -> tuple[HierarchicalALM, list[str]]:
+    alm, calls = _alm(), []
+    alm.register_load_state_dict_pre_hook(lambda opt, sd: calls.append("pre"))
+    alm.register_load_state_dict_post_hook(lambda opt: calls.append(f"post at i={opt.outer_iteration}"))
+    return alm, calls
+
+
+def test_a_prepared_load_writes_nothing_until_applied():
+    source = _alm()
+    source.update_multipliers({"r": R})
+    alm, calls = _hooked()
+    prepared = alm.prepare_load(source.state_dict())
+    assert isinstance(prepared, PreparedLoad)
+    assert calls == ["pre"] and _state(alm) == (0, [0.0, 0.0, 0.0, 0.0])
+    prepared.apply()
+    assert calls == ["pre", "post at i=1"] and _state(alm) == (1, [-1.0, -2.0, -3.0, -0.0])
+
+
+def test_a_prepared_load_is_refused_after_another_commit_without_its_post_hooks():
+    source = _alm()
+    source.update_multipliers({"r": R})
+    alm, calls = _hooked()
+    prepared = alm.prepare_load(source.state_dict())
+    alm.update_multipliers({"r": torch.ones(4)})
+    with pytest.raises(RuntimeError, match=r"changed since this plan was made.*nothing was written"):
+        prepared.apply()
+    assert calls == ["pre"] and _state(alm) == (1, [-1.0, -1.0, -1.0, -1.0])
+
+
+def test_a_refused_prepare_load_writes_nothing():
+    alm, calls = _hooked()
+    saved = _alm().state_dict()
+    saved["multipliers"] = {"r": torch.ones(4)}  # outside -K° = R_-
+    with pytest.raises(ValueError, match="'r'"):
+        alm.prepare_load(saved)
+    assert calls == ["pre"] and _state(alm) == (0, [0.0, 0.0, 0.0, 0.0])
