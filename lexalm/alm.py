@@ -7,9 +7,9 @@ Lagrangian holds and how the multipliers move is the method's (:mod:`lexalm.meth
 by default :class:`~lexalm.methods.shift.ShiftAware`; the paper's Algorithm 1 is
 :class:`~lexalm.methods.ialm.IALM`): the shell parses and
 checks, plans and applies. Every change of state is checked into a
-:class:`~lexalm.plan.Plan` first, and :meth:`HierarchicalALM._apply` is the one code that
-writes: the tables (:mod:`lexalm.tables`), the outer state, the method's state and the
-penalties in force.
+:class:`~lexalm.plan.Plan` first, and :meth:`Shell._apply <lexalm.shell.Shell._apply>` (:mod:`lexalm.shell`) is
+the one code that writes: the tables (:mod:`lexalm.tables`), the outer state, the method's state and the
+penalties in force. This module holds the verbs.
 """
 
 from __future__ import annotations
@@ -22,28 +22,25 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
-from . import checkpoint, records
+from . import checkpoint
 from . import plan as plans
 from ._checks import flag, positive_finite
 from .block import ConstraintBlock
-from .distributed import sync_for
-from .method import Method, View
+from .method import Method
 from .methods.shift import ShiftAware
 from .problem import Problem
 from .report import Report, build
-from .residuals import Residual, Rows, check_values
+from .residuals import Residual, check_values
 from .schedules import ScheduleWarning, check_hierarchy
-from .state import OuterState, Penalties
-from .stopping import grad_sq_norm
-from .tables import Tables
-from .update import ChunkResult, Chunks, Note, OuterUpdate, PreparedLoad, warn
-from .wrapped import WrappedOptimizer
+from .shell import Shell
+from .update import OuterUpdate, PreparedLoad, warn
 
 __all__ = ["HierarchicalALM"]
 
 
-class HierarchicalALM(WrappedOptimizer):
-    r"""The hierarchical inexact augmented Lagrangian method around any torch optimizer.
+class HierarchicalALM(Shell):
+    r"""The hierarchical inexact augmented Lagrangian method around any torch optimizer (its state and one writer:
+    :class:`~lexalm.shell.Shell`).
 
     Blocks of equal ``priority`` form a level; level 0 (the smallest priority)
     is the most important. The iterates tend to the lexicographic
@@ -120,19 +117,11 @@ class HierarchicalALM(WrappedOptimizer):
             raise TypeError("optimizer is already a HierarchicalALM; wrap the base optimizer once")
         method = ShiftAware() if method is None else method
         problem = Problem(blocks, check_weights=flag(check_schedules, "check_schedules") and method.schedules)
-        self._tol = positive_finite(feasibility_tol, "feasibility_tol")
+        tol = positive_finite(feasibility_tol, "feasibility_tol")
         self.check_values = flag(check_values, "check_values")
-        super().__init__(optimizer)
-        self._problem, self._method = problem, method
-        self._process_group, self._sync = process_group, sync_for(process_group)
         if device is None:
             device = next((p.device for g in optimizer.param_groups for p in g["params"]), torch.device("cpu"))
-        self._device = torch.device(device)
-        self._tables = Tables(problem.blocks, self._device, ("multipliers", *self._method.tables))
-        self._penalties = Penalties(problem.blocks, self._device)
-        self._version, self._settled, self._outer = 0, None, OuterState()
-        self._state = self._method.initial(problem)
-        self._gradient: Tensor | None = None  # the squared gradient norm at the last step, if the method observes it
+        super().__init__(optimizer, problem, method, torch.device(device), tol, process_group)
         start = plans.start(self._now(), multipliers or {})
         self._apply(start)
         if self._method.schedules:  # (a method of its own penalties has no schedule to check)
@@ -191,14 +180,6 @@ class HierarchicalALM(WrappedOptimizer):
         """A copy of a block's multipliers, in the block's shape (paper's sign: ``λ ∈ -K°``)."""
         return self._tables.table("multipliers", self._problem.known(name)).external().clone()
 
-    def to(self, device: torch.device | str) -> HierarchicalALM:
-        """Move the multiplier tables (not the parameters) to ``device``; returns ``self``."""
-        torch.empty(0, device=device)  # an unavailable device fails here, before anything moved
-        device = torch.device(device)
-        self._apply(plans.Plan(self._version, device=device, outer=self._outer.to(device),
-                              method=records.to(self._state, device)))  # fmt: skip
-        return self
-
     def __repr__(self) -> str:
         """The blocks with the penalties in force (a method's own, or the schedules' at this outer iteration) and the
         method."""
@@ -209,31 +190,7 @@ class HierarchicalALM(WrappedOptimizer):
         name, i, method = type(self).__name__, self.outer_iteration, self._method
         return f"{name}(outer_iteration={i}, method={method!r}, blocks=[{blocks}], optimizer={self.optimizer!r})"
 
-    def __getstate__(self) -> dict[str, Any]:
-        """Everything but the hooks (as for a torch optimizer: a copy starts without them) and the process group."""
-        if self._process_group is not None and not isinstance(self._process_group, str):
-            raise TypeError(
-                f"a {type(self).__name__} with an explicit process_group cannot be pickled or copied (a process "
-                "group does not pickle); save state_dict() instead, or build it with process_group='auto'"
-            )
-        return {k: v for k, v in super().__getstate__().items() if k != "_sync"}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        if "feasibility_tol" in state:  # pickled by a lexalm whose tolerance was a plain attribute
-            state = {**state, "_tol": state.pop("feasibility_tol")}
-        super().__setstate__(state)
-        self._sync = sync_for(self._process_group)
-
     # ------------------------------------------------------------------ the loop's verbs
-    def _step(self, closure: Any = None) -> Any:
-        """The base optimizer's step; a method that observes steps gets the parameters' gradient norm then (kept as
-        a tensor: read at the outer update, no host synchronization here)."""
-        loss = super()._step(closure)
-        if self._method.observes_steps:
-            params = [p for p in self._parameters() if p.grad is not None]
-            self._gradient = grad_sq_norm(params) if params else None
-        return loss
-
     def lagrangian(self, objective: Tensor, residuals: Mapping[str, Residual]) -> Tensor:
         r"""The augmented Lagrangian, differentiable in the residuals (the paper's method's, below; another
         :mod:`method <lexalm.method>` has its own terms).
@@ -356,95 +313,3 @@ class HierarchicalALM(WrappedOptimizer):
         for pre_hook in self._optimizer_load_state_dict_pre_hooks.values():
             state_dict = pre_hook(self, state_dict) or state_dict
         return PreparedLoad(self, plans.load(self._now(), state_dict))
-
-    # ------------------------------------------------------------------ the host side (lexalm.update.Host)
-    # What an OuterUpdate, a PreparedUpdate and a PreparedLoad call, not a training loop: they read and plan,
-    # host_write alone writes (through _apply).
-    @property
-    def host_version(self) -> int:
-        """What identifies the state: it changes with every committed update and every load."""
-        return self._version
-
-    @property
-    def host_defers_dense(self) -> bool:
-        """Whether a dense residual at an update waits for its average over the process group's ranks."""
-        return self._sync is not None
-
-    def host_parse(self, residuals: Mapping[str, Residual]) -> dict[str, Rows]:
-        """An update's chunk parsed into rows (some blocks may be missing); the values are not checked."""
-        return self._parse(residuals, require_all=False)
-
-    def host_evaluate(self, name: str, rows: Rows) -> ChunkResult:
-        """The method's evaluation of a chunk's rows of ``name`` (:func:`lexalm.plan.evaluate`); nothing written."""
-        return plans.evaluate(self._now(), name, rows)
-
-    def host_plan(self, chunks: Chunks) -> plans.Plan:
-        """Every check of an update's staged chunks, into its plan (:func:`lexalm.plan.update`); nothing written."""
-        return plans.update(self._now(), chunks)
-
-    def host_write(self, plan: plans.Plan) -> list[Note]:
-        """Write a checked plan (:meth:`_apply`); returns the warnings to give."""
-        return self._apply(plan)
-
-    def host_loaded(self) -> None:
-        """The load post-hooks, once a load is written."""
-        for post_hook in self._optimizer_load_state_dict_post_hooks.values():
-            post_hook(self)
-
-    # ------------------------------------------------------------------ the one writer
-    def _apply(self, plan: plans.Plan) -> list[Note]:
-        """Write a checked plan (:mod:`lexalm.plan`), in this order: the base optimizer's state, the device, the
-        weights, the tables, the outer state, the method's state, the penalties in force. Returns the warnings to
-        give after the writes.
-
-        Raises:
-            RuntimeError, ValueError: before any write, where the ALM changed since the plan was made (another
-                update or a load, or a residual of another shape given to :meth:`lagrangian` since).
-        """
-        if plan.version != self._version:
-            raise RuntimeError("the ALM changed since this plan was made (another update was committed, or a state "
-                               "dict loaded); nothing was written")  # fmt: skip
-        self._tables.check_shapes(plan.shapes)
-        with torch.inference_mode(False):  # planned under inference mode, the state stays trainable (Tables.apply)
-            if plan.optimizer is not None:
-                self.optimizer.load_state_dict(plan.optimizer)
-            if plan.device is not None:
-                self._device = plan.device
-                self._tables.to(plan.device)
-                self._penalties.to(plan.device)
-            if plan.settled is not None and self._settled is None:
-                self._settled = plan.settled
-            self._tables.apply(plan.writes)
-            if plan.outer is not None:
-                self._outer, self._version = plan.outer, self._version + 1
-            if plan.method is not plans.KEEP:
-                self._state = plan.method
-            if plan.penalties is not None:
-                self._penalties.set(plan.penalties)
-            if plan.inner:
-                self._gradient = None
-        return list(plan.notes)
-
-    # ------------------------------------------------------------------ reading
-    def _view(self) -> View:
-        """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""
-        return View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
-                    self._tol, self._device, self._parameters)  # fmt: skip
-
-    def _now(self) -> plans.Now:
-        """The ALM as it stands, read-only: what plans are made from."""
-        return plans.Now(self._view(), self._tables, self._method, self._state, self._version, self._gradient,
-                         self._sync, self.optimizer, type(self).__name__)  # fmt: skip
-
-    def _parameters(self) -> list[Tensor]:
-        return [p for g in self.optimizer.param_groups for p in g["params"]]
-
-    def _parse(self, residuals: Mapping[str, Residual], require_all: bool = True) -> dict[str, Rows]:
-        return self._problem.parse(residuals, self._tables.shapes(), self._device, require_all)
-
-    def host_diverged(self) -> str:
-        """What a non-finite residual at an update says besides: where the run is, and the likely cause (host side)."""
-        penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in self._penalties.values.items())
-        return (f"at the update after outer iteration i={self.outer_iteration}, with the penalties {penalties} in "
-                "force: an inner loop that diverged (a step too long for the penalties) gives non-finite residuals; "
-                "try a smaller learning rate")  # fmt: skip

@@ -45,9 +45,10 @@ from torch import Tensor
 
 from ._checks import caller_level
 from .alm import HierarchicalALM
+from .chunks import Note
 from .report import Report
 from .status import Status
-from .update import Note, OuterUpdate, PreparedLoad, PreparedUpdate
+from .update import OuterUpdate, PreparedLoad, PreparedUpdate
 
 __all__ = ["Batch", "BatchReport", "BatchUpdate"]
 

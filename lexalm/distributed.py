@@ -35,9 +35,9 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
+from .chunks import ChunkResult, Chunks, figures
 from .report import NORMS, RowStats
 from .residuals import Rows
-from .update import ChunkResult, Chunks, figures
 
 __all__ = ["Sync", "resolve", "sync_for"]
 

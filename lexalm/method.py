@@ -37,13 +37,13 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar
 import torch
 from torch import Tensor
 
+from .chunks import ChunkResult, Note
 from .problem import Problem, Settled
 from .residuals import Rows
 from .schedules import Schedule
 from .state import OuterState, Penalties
 from .status import Decision, history_decisions
 from .tables import TablesView, Write
-from .update import ChunkResult, Note
 
 if TYPE_CHECKING:
     from .report import MethodInfo

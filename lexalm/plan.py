@@ -25,15 +25,15 @@ from torch.optim import Optimizer
 
 from ._checks import caller_level
 from .checkpoint import Loading, Writer, check_optimizer_groups, load_outer, read, read_method
+from .chunks import ChunkResult, Chunks, Note, figures
 from .distributed import Sync
 from .method import Method, View
 from .multipliers import Checked
 from .problem import Settled
-from .residuals import Rows
+from .residuals import Residual, Rows
 from .schedules import Schedule, ScheduleWarning
 from .state import OuterState
 from .tables import Tables, Write
-from .update import ChunkResult, Chunks, Note, figures
 from .weights import level_rates, table_rows
 
 __all__ = ["KEEP", "Now", "Plan", "evaluate", "load", "settle", "start", "update"]
@@ -103,6 +103,17 @@ class Now:
         now)."""
         view = self.view if settled is None else replace(self.view, settled=settled)
         return self.method.in_force(view, state, self.view.problem.penalties_at(i, view.schedules()))
+
+    def parse(self, residuals: Mapping[str, Residual], require_all: bool = True) -> dict[str, Rows]:
+        """Residuals parsed into rows against the tables' shapes (the structural checks of :mod:`lexalm.residuals`)."""
+        return self.view.problem.parse(residuals, self.tables.shapes(), self.view.device, require_all)
+
+    def diverged(self) -> str:
+        """What a non-finite residual at an update says besides: where the run is, and the likely cause."""
+        penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in self.view.penalties.values.items())
+        return (f"at the update after outer iteration i={self.view.outer.iteration}, with the penalties {penalties} "
+                "in force: an inner loop that diverged (a step too long for the penalties) gives non-finite "
+                "residuals; try a smaller learning rate")  # fmt: skip
 
     def writer(self) -> Writer:
         """Who writes this ALM's state dicts (its class, its method's name, its base optimizer's class)."""

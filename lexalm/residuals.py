@@ -82,37 +82,49 @@ def parse(block: ConstraintBlock, shape: tuple[int, ...] | None, value: object, 
         )
     if index is None:
         full = tuple(c.shape)
-        if shape is None:
-            try:
-                block.cone.check_shape(full)
-            except ValueError as err:
-                raise ValueError(f"{where}: {err}") from None
-        elif full != shape:
-            raise ValueError(f"{where}: residual has shape {full}, the block's shape is {shape}")
-        c = c if block.has_rows(full) else c.unsqueeze(0)
+        c = _full(block, shape, c, where)
     else:
-        if shape is None:
-            raise ValueError(f"{where}: rows by index need a declared shape= (the number of rows)")
-        if not block.has_rows(shape):
-            raise ValueError(
-                f"{where}: shape {shape} has no row dim for {block.cone!r}; give the full residual, not (rows, index)"
-            )
-        if not block.cone.indexable(shape):
-            raise ValueError(
-                f"{where}: {block.cone!r} differs from row to row: give the full residual, not rows by index"
-            )
-        if not isinstance(index, Tensor) or index.dtype != torch.long or index.ndim != 1:
-            raise TypeError(f"{where}: index must be a 1-D int64 (torch.long) tensor, got {_describe(index)}")
-        if index.device != device:
-            raise ValueError(f"{where}: index is on {index.device}, the multipliers on {device}")
-        want = (index.shape[0], *shape[1:])
-        if tuple(c.shape) != want:
-            raise ValueError(
-                f"{where}: rows have shape {tuple(c.shape)}, expected {want} "
-                f"({index.shape[0]} indices, row shape {shape[1:]})"
-            )
+        _check_rows(block, shape, c, index, device, where)
         full = shape
     return Rows(c.to(torch.promote_types(c.dtype, block.dtype)), index, full)
+
+
+def _full(block: ConstraintBlock, shape: tuple[int, ...] | None, c: Tensor, where: str) -> Tensor:
+    """A full residual checked against the block's shape (or its cone, the first time), with a row dim."""
+    full = tuple(c.shape)
+    if shape is None:
+        try:
+            block.cone.check_shape(full)
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
+    elif full != shape:
+        raise ValueError(f"{where}: residual has shape {full}, the block's shape is {shape}{_hint(block, full, shape)}")
+    return c if block.has_rows(full) else c.unsqueeze(0)
+
+
+def _check_rows(
+    block: ConstraintBlock, shape: tuple[int, ...] | None, c: Tensor, index: object, device: torch.device, where: str
+) -> None:
+    """Rows by index checked against the block's declared shape: a row dim, a cone the same on every row, a 1-D
+    int64 index on the multipliers' device, one row per index."""
+    if shape is None:
+        raise ValueError(f"{where}: rows by index need a declared shape= (the number of rows)")
+    if not block.has_rows(shape):
+        raise ValueError(
+            f"{where}: shape {shape} has no row dim for {block.cone!r}; give the full residual, not (rows, index)"
+        )
+    if not block.cone.indexable(shape):
+        raise ValueError(f"{where}: {block.cone!r} differs from row to row: give the full residual, not rows by index")
+    if not isinstance(index, Tensor) or index.dtype != torch.long or index.ndim != 1:
+        raise TypeError(f"{where}: index must be a 1-D int64 (torch.long) tensor, got {_describe(index)}")
+    if index.device != device:
+        raise ValueError(f"{where}: index is on {index.device}, the multipliers on {device}")
+    want = (index.shape[0], *shape[1:])
+    if tuple(c.shape) != want:
+        raise ValueError(
+            f"{where}: rows have shape {tuple(c.shape)}, expected {want} "
+            f"({index.shape[0]} indices, row shape {shape[1:]})"
+        )
 
 
 def check_values(block: ConstraintBlock, rows: Rows, context: Callable[[], str] | None = None) -> None:
@@ -149,6 +161,14 @@ def check_values(block: ConstraintBlock, rows: Rows, context: Callable[[], str] 
     if repeated.numel():
         dup = int(repeated[0])
         raise ValueError(f"{where}: index has duplicates (row {dup} appears {int((rows.index == dup).sum())} times)")
+
+
+def _hint(block: ConstraintBlock, given: tuple[int, ...], shape: tuple[int, ...]) -> str:
+    """What to do where a residual of fewer rows than the block's comes without its index (a minibatch's)."""
+    if block.has_rows(shape) and len(given) == len(shape) and given[1:] == shape[1:] and given[0] < shape[0]:
+        return (f"; for {given[0]} of its {shape[0]} rows (a minibatch's) give the pair (rows, index), index the "
+                "rows' numbers in the block (a 1-D int64 tensor)")  # fmt: skip
+    return ""
 
 
 def _describe(x: object) -> str:

@@ -6,7 +6,7 @@ Its stages, settings and checkpoints are the method's (:mod:`lexalm.methods.stag
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -71,13 +71,7 @@ class StagedALM(HierarchicalALM):
                  grad_tol: float = 1e-6, window: int = 5, rtol: float = 1e-2,
                  max_stage_iterations: int | Sequence[int] | None = None, max_penalty: float | None = None,
                  **kwargs: Any) -> None:  # fmt: skip
-        blocks = tuple(blocks)
-        for b in blocks:
-            if isinstance(b, ConstraintBlock) and b.penalty is not None:
-                raise ValueError(
-                    f"block {b.name!r}: StagedALM uses one constant penalty (penalty=) for every shifted constraint; "
-                    "leave the block's penalty unset"
-                )
+        blocks = _checked(blocks, kwargs)
         stages = Stages(penalty=penalty, distance_weight=distance_weight, objective_weight=objective_weight, tol=tol,
                         grad_tol=grad_tol, window=window, rtol=rtol, max_stage_iterations=max_stage_iterations,
                         max_penalty=max_penalty)  # fmt: skip
@@ -92,7 +86,9 @@ class StagedALM(HierarchicalALM):
 
     @property
     def stage(self) -> int:
-        """The level whose shift is being found; ``len(levels)`` in the last (shifted-problem) stage."""
+        """The level whose shift is being found (stage ``k``: level ``k`` open, the levels above held to their frozen
+        shifts); ``len(levels)`` in the last stage, the shifted problem (every shift frozen, the objective on). The
+        report says it in words (:attr:`lexalm.Report.info`)."""
         return self._state.stage
 
     @property
@@ -120,3 +116,22 @@ for _setting in ("stage_penalty", "max_penalty", "distance_weight", "objective_w
                  "rtol"):  # fmt: skip
     setattr(StagedALM, _setting, property(lambda self, _s=_setting: getattr(self._method, _s),
                                           doc=f"The :class:`Stages` setting ``{_setting}``."))  # fmt: skip
+
+
+def _checked(blocks: Iterable[ConstraintBlock], kwargs: Mapping[str, Any]) -> tuple[ConstraintBlock, ...]:
+    """The blocks, each without a penalty of its own, and no ``method`` or ``check_schedules`` among the keywords
+    (StagedALM sets both)."""
+    for given in ("method", "check_schedules"):
+        if given in kwargs:
+            raise TypeError(
+                f"StagedALM takes no {given}=: it is HierarchicalALM(method=lexalm.methods.stages.Stages(...)) with "
+                f"its own schedules; for another method give {given}= to HierarchicalALM(optimizer, blocks, ...)"
+            )
+    blocks = tuple(blocks)
+    for b in blocks:
+        if isinstance(b, ConstraintBlock) and b.penalty is not None:
+            raise ValueError(
+                f"block {b.name!r}: StagedALM uses one constant penalty (penalty=) for every shifted constraint; "
+                "leave the block's penalty unset"
+            )
+    return blocks

@@ -11,6 +11,8 @@ pending writes to copies, lazily, and never to the tables.
 
 from __future__ import annotations
 
+import math
+import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -22,7 +24,7 @@ from .block import ConstraintBlock
 from .multipliers import Checked, MultiplierTable
 from .residuals import Rows, table_shape
 
-__all__ = ["Tables", "TablesView", "Write"]
+__all__ = ["Tables", "TablesView", "Write", "check_fit", "memory"]
 
 MULTIPLIERS = "multipliers"
 
@@ -139,6 +141,7 @@ class Tables:
     """
 
     def __init__(self, blocks: Mapping[str, ConstraintBlock], device: torch.device, kinds: Sequence[str]) -> None:
+        check_fit(blocks, device, len(kinds))
         self._tables = {kind: {n: MultiplierTable(b, device, kind) for n, b in blocks.items()} for kind in kinds}
 
     @property
@@ -232,3 +235,37 @@ class Tables:
         for tables in self._tables.values():
             for table in tables.values():
                 table.to(device)
+
+
+def memory(device: torch.device) -> int | None:
+    """The memory of ``device`` in bytes: physical memory for the CPU, the card's for CUDA; ``None``: not known."""
+    if device.type == "cpu" and hasattr(os, "sysconf"):
+        try:
+            return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError):
+            return None
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[1]
+    return None
+
+
+def check_fit(blocks: Mapping[str, ConstraintBlock], device: torch.device, kinds: int) -> None:
+    """Refuse, before anything is allocated, a declared shape whose tables (``kinds`` of them, in the block's dtype)
+    would not fit in the device's memory (where it is known).
+
+    Raises:
+        ValueError: naming the block, its shape and the bytes its tables would take.
+    """
+    total = memory(device)
+    if total is None:
+        return
+    for name, block in blocks.items():
+        if block.shape is None:
+            continue
+        size = kinds * math.prod(block.shape) * torch.empty(0, dtype=block.dtype).element_size()
+        if size > total:
+            raise ValueError(
+                f"block {name!r}: shape {block.shape} takes {size:.4g} bytes in its {kinds} per-row table(s) of "
+                f"{block.dtype} ({size / 2**30:.4g} GiB), more than the {total / 2**30:.4g} GiB of {device}; "
+                "nothing was allocated (is the shape the number of rows you meant?)"
+            )

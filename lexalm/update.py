@@ -4,8 +4,9 @@ An outer update has three steps, each a visible object over its ALM's :class:`Ho
 
 1. :class:`OuterUpdate` stages: it checks each chunk (values, rows given twice) and keeps what the
    ALM's method computes from it (a :class:`ChunkResult`); it writes no state of the ALM.
-2. :meth:`OuterUpdate.prepare` checks the whole update (its :class:`Chunks`) into a
-   :class:`~lexalm.plan.Plan` (:meth:`Host.host_plan`), nothing written: a :class:`PreparedUpdate`.
+2. :meth:`OuterUpdate.prepare` checks the whole update (its :class:`~lexalm.chunks.Chunks`) into a
+   :class:`~lexalm.plan.Plan` (:func:`lexalm.plan.update` on the host's :meth:`Host.host_now`), nothing
+   written: a :class:`PreparedUpdate`.
 3. :meth:`PreparedUpdate.apply` checks that the ALM has not changed since and writes the plan
    (:meth:`Host.host_write`, the ALM's one writer); the update's warnings (a :data:`Note` each) come
    after the writes. :meth:`OuterUpdate.commit` is the two phases at once.
@@ -20,70 +21,18 @@ from __future__ import annotations
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
-from functools import reduce
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import torch
 from torch import Tensor
 
+from . import plan as plans
 from ._checks import caller_level
-from .block import ConstraintBlock
-from .report import RowStats
+from .chunks import Chunks, Note
+from .plan import Now, Plan
 from .residuals import Residual, Rows, check_values, table_shape
 
-if TYPE_CHECKING:  # (lexalm.plan imports this module)
-    from .plan import Plan
-
-__all__ = ["ChunkResult", "Chunks", "Host", "Note", "OuterUpdate", "PreparedLoad", "PreparedUpdate", "figures", "warn"]
-
-Note = tuple[str, type[Warning]]
-"""A warning an outer update gives once it is written: its message and category."""
-
-
-@dataclass(frozen=True)
-class ChunkResult:
-    """What the ALM's method computes from one chunk of one block at an outer update (nothing is written yet).
-
-    Attributes:
-        index: The chunk's rows (``None``: every row).
-        multipliers: Their new multipliers.
-        stats: Their report figures.
-        estimate: What a variant keeps of the rows besides (:class:`~lexalm.StagedALM`: the stage's shift
-            estimate), or ``None``.
-        gap: A variant's convergence figure per row of the chunk (:class:`~lexalm.StagedALM`: how far each row's
-            shifted constraint or shift estimate is from settled, max abs; ``inf`` for a first estimate), or
-            ``None``.
-    """
-
-    index: Tensor | None
-    multipliers: Tensor
-    stats: RowStats
-    estimate: Tensor | None = None
-    gap: Tensor | None = None
-
-
-@dataclass
-class Chunks:
-    """The chunks an outer update has staged: per block, in the order given.
-
-    Attributes:
-        shapes: Each block's full residual shape.
-        results: Each block's evaluated chunks.
-        pending: Under ``torch.distributed``, each block's dense residual, to be averaged over the ranks and
-            evaluated at commit (``results`` has none for that block yet).
-    """
-
-    shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
-    results: dict[str, list[ChunkResult]] = field(default_factory=dict)
-    pending: dict[str, Rows] = field(default_factory=dict)
-
-    def names(self) -> set[str]:
-        return set(self.results) | set(self.pending)
-
-
-def figures(results: Mapping[str, list[ChunkResult]]) -> dict[str, RowStats]:
-    """Each block's figures over every chunk given of it."""
-    return {n: reduce(RowStats.merge, (c.stats for c in chunks)) for n, chunks in results.items()}
+__all__ = ["Host", "OuterUpdate", "PreparedLoad", "PreparedUpdate", "warn"]
 
 
 def warn(notes: Iterable[Note]) -> None:
@@ -93,42 +42,12 @@ def warn(notes: Iterable[Note]) -> None:
 
 
 class Host(Protocol):
-    """What an outer update and a load need of their ALM: its host side (:class:`~lexalm.HierarchicalALM` is one).
+    """What an outer update and a load need of their ALM (:class:`~lexalm.HierarchicalALM` is one): a read-only
+    snapshot to plan from, and its one writer. Not a training loop's verbs (``outer_update``, ``load_state_dict``,
+    ``prepare_load``)."""
 
-    The ``host_`` members are for the objects of this module, not for a training loop (whose verbs are
-    ``outer_update``, ``load_state_dict`` and ``prepare_load``). They read, and plan, without writing;
-    :meth:`host_write` alone writes.
-    """
-
-    @property
-    def blocks(self) -> tuple[ConstraintBlock, ...]:
-        """The constraint blocks."""
-        ...
-
-    @property
-    def host_version(self) -> int:
-        """What identifies the ALM's state: it changes with every committed update and every load."""
-        ...
-
-    @property
-    def host_defers_dense(self) -> bool:
-        """Whether a dense residual waits for its average over a process group's ranks (evaluated at the plan)."""
-        ...
-
-    def host_parse(self, residuals: Mapping[str, Residual]) -> dict[str, Rows]:
-        """A chunk's residuals parsed into rows (some blocks may be missing); the values are not checked."""
-        ...
-
-    def host_diverged(self) -> str:
-        """What a non-finite residual's message adds (where the run is, the likely cause)."""
-        ...
-
-    def host_evaluate(self, name: str, rows: Rows) -> ChunkResult:
-        """The method's evaluation of one block's rows (an overflow raises); nothing written."""
-        ...
-
-    def host_plan(self, chunks: Chunks) -> Plan:
-        """Every check of a whole update, into the plan of its writes; nothing written."""
+    def host_now(self) -> Now:
+        """The ALM as it stands, read-only (:class:`~lexalm.plan.Now`): its blocks, version, method, tables."""
         ...
 
     def host_write(self, plan: Plan) -> list[Note]:
@@ -142,7 +61,7 @@ class Host(Protocol):
 
 def _check_current(host: Host, began: int) -> None:
     """Refuse an update whose ALM changed since it began."""
-    if host.host_version != began:
+    if host.host_now().version != began:
         raise RuntimeError(
             "the ALM changed since this outer update began (another update was committed, or a state dict "
             "loaded): its chunks were evaluated on the old multipliers; nothing was written, start a new one"
@@ -231,10 +150,9 @@ class OuterUpdate:
     """
 
     def __init__(self, host: Host) -> None:
-        self._host = host
-        self._blocks = {b.name: b for b in host.blocks}
-        self._began = host.host_version
-        self._defer_dense = host.host_defers_dense  # dense residuals wait for their average over the ranks
+        now = host.host_now()
+        self._host, self._blocks, self._began = host, now.view.problem.blocks, now.version
+        self._defer_dense = now.sync is not None  # dense residuals wait for their average over the ranks
         self._open = True
         self._staged = Chunks()
         self._seen: dict[str, Tensor] = {}  # rows given so far, built from a block's second chunk on
@@ -244,22 +162,22 @@ class OuterUpdate:
         if not self._open:
             raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
         self._check_current()
-        staged, host = self._staged, self._host
+        staged, now = self._staged, self._host.host_now()
         # the indices copied: a buffer the caller refills for the next chunk must not move these rows
         parsed = {
             n: r if r.index is None else replace(r, index=r.index.clone())
-            for n, r in host.host_parse(residuals).items()
+            for n, r in now.parse(residuals, require_all=False).items()
         }
         masks: dict[str, Tensor] = {}
         for name, rows in parsed.items():
             if name in staged.shapes and rows.shape != staged.shapes[name]:
                 earlier = staged.shapes[name]
                 raise ValueError(f"block {name!r}: shape {rows.shape} differs from an earlier chunk's {earlier}")
-            check_values(self._blocks[name], rows, host.host_diverged)
+            check_values(self._blocks[name], rows, now.diverged)
             if name in staged.names():  # a later chunk of this block: its rows must be new
                 masks[name] = self._unseen(name, rows)
         results = {  # every block of the chunk evaluated (an overflow raises here) before any is staged
-            n: host.host_evaluate(n, rows)
+            n: plans.evaluate(now, n, rows)
             for n, rows in parsed.items()
             if not (self._defer_dense and rows.index is None)
         }
@@ -315,7 +233,7 @@ class OuterUpdate:
             raise RuntimeError("this outer update is closed")
         self._open = False
         self._check_current()
-        return PreparedUpdate(self._host, self._host.host_plan(self._staged))
+        return PreparedUpdate(self._host, plans.update(self._host.host_now(), self._staged))
 
     def _check_current(self) -> None:
         """Refuse, and close, an update whose ALM changed since it began."""

@@ -44,9 +44,8 @@ def test_an_update_goes_through_the_host_writing_only_at_apply():
     update.add({"r": (R[:2], torch.tensor([0, 1]))})
     update.add({"r": (R[2:], torch.tensor([2, 3]))})
     prepared = update.prepare()
-    assert isinstance(prepared, PreparedUpdate) and prepared.plan.version == alm.host_version
-    assert "host_write" not in host.calls and host.calls.count("host_plan") == 1
-    assert host.calls.count("host_evaluate") == 2  # one per chunk, as it is added
+    assert isinstance(prepared, PreparedUpdate) and prepared.plan.version == alm.host_now().version == 0
+    assert set(host.calls) == {"host_now"}  # every read a snapshot: nothing written until apply
     assert _state(alm) == (0, [0.0, 0.0, 0.0, 0.0])  # prepared: nothing written
     assert prepared.apply() == []  # (the paper's method gives no warnings)
     assert host.calls[-1] == "host_write" and host.calls.count("host_write") == 1

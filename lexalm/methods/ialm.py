@@ -8,11 +8,11 @@ import torch
 from torch import Tensor
 
 from .. import functional as F
+from ..chunks import ChunkResult
 from ..method import Advance, Method, View
 from ..problem import Problem
 from ..report import RowStats
 from ..residuals import Rows
-from ..update import ChunkResult
 
 __all__ = ["IALM"]
 

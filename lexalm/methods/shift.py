@@ -64,6 +64,7 @@ from torch import Tensor
 
 from .. import functional as F
 from .._checks import bounded_int, positive_finite
+from ..chunks import ChunkResult
 from ..cones import ConvexSet, Enlarged, row_norms
 from ..method import Advance, Method, View
 from ..multipliers import Checked
@@ -72,7 +73,6 @@ from ..report import Freeze, MethodInfo, RowStats
 from ..residuals import Rows
 from ..state import Decision
 from ..tables import TablesView, Write
-from ..update import ChunkResult
 from ..weights import table_rows
 from .evidence import Calm, Notes, gradient_norm, largest, row_max_abs
 from .shift_state import ShiftState

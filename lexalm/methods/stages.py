@@ -70,6 +70,7 @@ from torch import Tensor
 from .. import functional as F
 from .._checks import bounded_int, finite_real, flag, positive_finite, positive_int
 from ..checkpoint import caps_setting
+from ..chunks import ChunkResult
 from ..cones import row_norms
 from ..method import Advance, Method, View
 from ..multipliers import Checked
@@ -78,7 +79,6 @@ from ..report import Freeze, MethodInfo, RowStats
 from ..residuals import Rows, table_shape
 from ..status import Decision, frozen_decisions
 from ..tables import TablesView, Write
-from ..update import ChunkResult
 from . import pin as pins
 from .evidence import Calm, Notes, calm_window, gradient_norm, largest, row_max_abs
 from .pin import PIN_ROUNDOFF, RISES

@@ -1,0 +1,156 @@
+"""The shell's state and its one writer: what an ALM holds, how it is read and how it is written.
+
+:class:`Shell` holds the problem, the method and its state, the tables (:mod:`lexalm.tables`), the
+penalties in force, the outer state, the settled weights, the version and the device. It is read as a
+:class:`~lexalm.method.View` (what a method reads) or a :class:`~lexalm.plan.Now` (what plans are made
+from), and :meth:`Shell._apply` is the one code that writes it, from a checked
+:class:`~lexalm.plan.Plan`. It is the :class:`~lexalm.update.Host` of the two-phase changes (an outer
+update, a load). The verbs a training loop calls are :class:`~lexalm.HierarchicalALM`'s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.optim import Optimizer
+
+from . import plan as plans
+from . import records
+from .chunks import Note
+from .distributed import sync_for
+from .method import Method, View
+from .problem import Problem
+from .residuals import Residual, Rows
+from .state import OuterState, Penalties
+from .stopping import grad_sq_norm
+from .tables import Tables
+from .wrapped import WrappedOptimizer
+
+__all__ = ["Shell"]
+
+
+class Shell(WrappedOptimizer):
+    """An ALM's state around a base optimizer, and its one writer (see the module text).
+
+    Args:
+        optimizer: The base optimizer.
+        problem: The checked blocks and levels.
+        method: The algorithm; its state starts at ``method.initial(problem)``.
+        device: Where the tables live.
+        tol: The tolerance (the status rule's and the default method's units).
+        process_group: As :class:`~lexalm.HierarchicalALM`'s.
+    """
+
+    def __init__(
+        self, optimizer: Optimizer, problem: Problem, method: Method[Any], device: torch.device, tol: float,
+        process_group: Any,
+    ) -> None:  # fmt: skip
+        super().__init__(optimizer)
+        self._problem, self._method, self._tol, self._device = problem, method, tol, device
+        self._process_group, self._sync = process_group, sync_for(process_group)
+        self._tables = Tables(problem.blocks, device, ("multipliers", *method.tables))
+        self._penalties = Penalties(problem.blocks, device)
+        self._version, self._settled, self._outer = 0, None, OuterState()
+        self._state = method.initial(problem)
+        self._gradient: Tensor | None = None  # the squared gradient norm at the last step, if the method observes it
+
+    # ------------------------------------------------------------------ the host side (lexalm.update.Host)
+    def host_now(self) -> plans.Now:
+        """The ALM as it stands, read-only: what an outer update or a load plans from."""
+        return self._now()
+
+    def host_write(self, plan: plans.Plan) -> list[Note]:
+        """Write a checked plan (:meth:`_apply`); returns the warnings to give."""
+        return self._apply(plan)
+
+    def host_loaded(self) -> None:
+        """The load post-hooks, once a load is written."""
+        for post_hook in self._optimizer_load_state_dict_post_hooks.values():
+            post_hook(self)
+
+    # ------------------------------------------------------------------ the one writer
+    def _apply(self, plan: plans.Plan) -> list[Note]:
+        """Write a checked plan (:mod:`lexalm.plan`), in this order: the base optimizer's state, the device, the
+        weights, the tables, the outer state, the method's state, the penalties in force. Returns the warnings to
+        give after the writes.
+
+        Raises:
+            RuntimeError, ValueError: before any write, where the ALM changed since the plan was made (another
+                update or a load, or a residual of another shape given to ``lagrangian`` since).
+        """
+        if plan.version != self._version:
+            raise RuntimeError("the ALM changed since this plan was made (another update was committed, or a state "
+                               "dict loaded); nothing was written")  # fmt: skip
+        self._tables.check_shapes(plan.shapes)
+        with torch.inference_mode(False):  # planned under inference mode, the state stays trainable (Tables.apply)
+            if plan.optimizer is not None:
+                self.optimizer.load_state_dict(plan.optimizer)
+            if plan.device is not None:
+                self._device = plan.device
+                self._tables.to(plan.device)
+                self._penalties.to(plan.device)
+            if plan.settled is not None and self._settled is None:
+                self._settled = plan.settled
+            self._tables.apply(plan.writes)
+            if plan.outer is not None:
+                self._outer, self._version = plan.outer, self._version + 1
+            if plan.method is not plans.KEEP:
+                self._state = plan.method
+            if plan.penalties is not None:
+                self._penalties.set(plan.penalties)
+            if plan.inner:
+                self._gradient = None
+        return list(plan.notes)
+
+    def to(self, device: torch.device | str) -> Shell:
+        """Move the multiplier tables (not the parameters) to ``device``; returns ``self``."""
+        torch.empty(0, device=device)  # an unavailable device fails here, before anything moved
+        device = torch.device(device)
+        self._apply(plans.Plan(self._version, device=device, outer=self._outer.to(device),
+                              method=records.to(self._state, device)))  # fmt: skip
+        return self
+
+    def _step(self, closure: Any = None) -> Any:
+        """The base optimizer's step; a method that observes steps gets the parameters' gradient norm then (kept as
+        a tensor: read at the outer update, no host synchronization here)."""
+        loss = super()._step(closure)
+        if self._method.observes_steps:
+            params = [p for p in self._parameters() if p.grad is not None]
+            self._gradient = grad_sq_norm(params) if params else None
+        return loss
+
+    # ------------------------------------------------------------------ reading
+    def _view(self) -> View:
+        """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""
+        return View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
+                    self._tol, self._device, self._parameters)  # fmt: skip
+
+    def _now(self) -> plans.Now:
+        """The ALM as it stands, read-only: what plans are made from."""
+        return plans.Now(self._view(), self._tables, self._method, self._state, self._version, self._gradient,
+                         self._sync, self.optimizer, type(self).__name__)  # fmt: skip
+
+    def _parameters(self) -> list[Tensor]:
+        return [p for g in self.optimizer.param_groups for p in g["params"]]
+
+    def _parse(self, residuals: Mapping[str, Residual], require_all: bool = True) -> dict[str, Rows]:
+        return self._problem.parse(residuals, self._tables.shapes(), self._device, require_all)
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, Any]:
+        """Everything but the hooks (as for a torch optimizer: a copy starts without them) and the process group."""
+        if self._process_group is not None and not isinstance(self._process_group, str):
+            raise TypeError(
+                f"a {type(self).__name__} with an explicit process_group cannot be pickled or copied (a process "
+                "group does not pickle); save state_dict() instead, or build it with process_group='auto'"
+            )
+        return {k: v for k, v in super().__getstate__().items() if k != "_sync"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if "feasibility_tol" in state:  # pickled by a lexalm whose tolerance was a plain attribute
+            state = {**state, "_tol": state.pop("feasibility_tol")}
+        super().__setstate__(state)
+        self._sync = sync_for(self._process_group)
