@@ -156,6 +156,7 @@ def outcome(problem: Problem, reports: list, objective: float | None = None) -> 
 
 
 _EXACT: dict[str, tuple[float, list[float]]] = {}
+_POINTS: dict[str, object] = {}  # the answers f* (numpy, float64) of the problems solved so far
 
 
 def exact(problem: Problem) -> tuple[float, list[float]]:
@@ -166,6 +167,13 @@ def exact(problem: Problem) -> tuple[float, list[float]]:
     if problem.name not in _EXACT:
         _EXACT[problem.name] = _solve(problem)
     return _EXACT[problem.name]
+
+
+def exact_point(problem: Problem):
+    """The answer :func:`exact` solves for: the predictions f* at every point of ``problem.x`` (a float64 numpy
+    array), from which each row's least-violation shift is read (``problem.residuals`` at f*)."""
+    exact(problem)
+    return _POINTS[problem.name]
 
 
 def _solve(problem: Problem) -> tuple[float, list[float]]:
@@ -190,6 +198,7 @@ def _solve(problem: Problem) -> tuple[float, list[float]]:
                 G.append(-M), h.append(r0)
         levels.append(QPLevel(*(np.concatenate(v) for v in (A, b, G, h))))
     f, violations = lexicographic(y.numpy(), levels)
+    _POINTS[problem.name] = f
     return float(np.mean((f - y.numpy()) ** 2)), violations
 
 
