@@ -71,7 +71,9 @@ class HierarchicalALM(Shell):
         feasibility_tol: The tolerance, fixed for the run: the status rule's (a level whose least violation is
             within it reads feasible; :mod:`lexalm.status`) and the default method's units (its penalties scale
             with :math:`(10^{-3}/\text{tol})^2`, so residuals and ``feasibility_tol`` scaled together give the same
-            iterates). Give it in your residuals' units: the default 1e-3 suits residuals of order 1.
+            iterates). Give it in your residuals' units: the default (``None``: 1e-3) suits residuals of order 1,
+            and the first update warns where every block's residuals are within 10 times it, or a block's above
+            1e6 times it.
         check_values: Also check values (NaN/Inf, index range, duplicates) in
             :meth:`lagrangian`. Off by default: the checks synchronize with the
             device at every step. :meth:`update_multipliers` always checks.
@@ -106,7 +108,7 @@ class HierarchicalALM(Shell):
         method: Method[Any] | None = None,
         device: torch.device | str | None = None,
         multipliers: Mapping[str, Tensor] | None = None,
-        feasibility_tol: float = 1e-3,
+        feasibility_tol: float | None = None,
         check_values: bool = False,
         check_schedules: bool = True,
         process_group: Any = "auto",
@@ -117,11 +119,11 @@ class HierarchicalALM(Shell):
             raise TypeError("optimizer is already a HierarchicalALM; wrap the base optimizer once")
         method = ShiftAware() if method is None else method
         problem = Problem(blocks, check_weights=flag(check_schedules, "check_schedules") and method.schedules)
-        tol = positive_finite(feasibility_tol, "feasibility_tol")
+        tol = 1e-3 if feasibility_tol is None else positive_finite(feasibility_tol, "feasibility_tol")
         self.check_values = flag(check_values, "check_values")
         if device is None:
             device = next((p.device for g in optimizer.param_groups for p in g["params"]), torch.device("cpu"))
-        super().__init__(optimizer, problem, method, torch.device(device), tol, process_group)
+        super().__init__(optimizer, problem, method, torch.device(device), tol, process_group, feasibility_tol is None)
         start = plans.start(self._now(), multipliers or {})
         self._apply(start)
         if self._method.schedules:  # (a method of its own penalties has no schedule to check)

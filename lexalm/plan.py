@@ -97,6 +97,7 @@ class Now:
     sync: Sync | None
     optimizer: Optimizer
     name: str
+    checks_scale: bool = False  # the tolerance is the default: the first update checks the residuals' scale
 
     def in_force(self, state: Any, i: int, settled: Settled | None) -> dict[str, float]:
         """The method's penalties at outer iteration ``i`` with ``state`` (``settled``'s schedules where it settles
@@ -185,7 +186,8 @@ def update(now: Now, chunks: Chunks) -> Plan:
     penalties = now.in_force(advance.state, outer.iteration, settled)
     warn(settled)  # before the writes: an error changes nothing
     return Plan(now.version, shapes=dict(chunks.shapes), settled=settled, writes=(*writes, *advance.writes),
-                outer=outer, method=advance.state, penalties=penalties, inner=True, notes=advance.notes)  # fmt: skip
+                outer=outer, method=advance.state, penalties=penalties, inner=True,
+                notes=(*scale_notes(chunks.largest, view.feasibility_tol), *advance.notes))  # fmt: skip
 
 
 def load(now: Now, state_dict: Mapping[str, Any]) -> Plan:
@@ -234,6 +236,32 @@ def _multiplier_writes(
         else:
             writes += [Write.rows("multipliers", name, c.index, c.multipliers) for c in chunks]
     return writes
+
+
+SMALL, LARGE = 10.0, 1e6
+"""The residuals' scale against the default tolerance that :func:`scale_notes` warns of: every block's largest
+residual within ``SMALL`` times it, or a block's above ``LARGE`` times it."""
+
+
+def scale_notes(largest: Mapping[str, float], tol: float) -> tuple[Note, ...]:
+    """The warning of a first update whose residuals make the default tolerance meaningless (``largest``: each
+    block's largest absolute residual; empty: not checked): every block's within ``SMALL * tol`` (but not all 0: the
+    tolerance is as large as the problem, and a level violated by several times its residuals reads feasible), or
+    a block's above ``LARGE * tol`` (a tolerance a millionth of the residuals, which no noisy inner loop meets)."""
+    if not largest:
+        return ()
+    huge = sorted(n for n, v in largest.items() if v > LARGE * tol)
+    top = max(largest.values())
+    if huge:
+        what = f"block(s) {huge} have residuals up to {max(largest[n] for n in huge):.3g}, over {LARGE:g} times"
+    elif 0 < top <= SMALL * tol:
+        what = f"every block's residuals are at most {top:.3g}, within {SMALL:g} times"
+    else:
+        return ()
+    return ((f"{what} the default feasibility_tol={tol:g} at the first update: the tolerance is in the residuals' "
+             "units (the status rule's, and the default method's penalties are scaled by it); give "
+             "HierarchicalALM(..., feasibility_tol=...) in your residuals' units, e.g. 1e-3 of their typical size",
+             UserWarning),)  # fmt: skip
 
 
 def warn(settled: Settled | None) -> None:

@@ -42,14 +42,17 @@ class Shell(WrappedOptimizer):
         device: Where the tables live.
         tol: The tolerance (the status rule's and the default method's units).
         process_group: As :class:`~lexalm.HierarchicalALM`'s.
+        checks_scale: Whether the first update warns where the residuals' scale makes ``tol`` meaningless (the
+            tolerance is the default, not given; :func:`lexalm.plan.scale_notes`).
     """
 
     def __init__(
         self, optimizer: Optimizer, problem: Problem, method: Method[Any], device: torch.device, tol: float,
-        process_group: Any,
+        process_group: Any, checks_scale: bool = False,
     ) -> None:  # fmt: skip
         super().__init__(optimizer)
         self._problem, self._method, self._tol, self._device = problem, method, tol, device
+        self._checks_scale = checks_scale
         self._process_group, self._sync = process_group, sync_for(process_group)
         self._tables = Tables(problem.blocks, device, ("multipliers", *method.tables))
         self._penalties = Penalties(problem.blocks, device)
@@ -131,7 +134,7 @@ class Shell(WrappedOptimizer):
     def _now(self) -> plans.Now:
         """The ALM as it stands, read-only: what plans are made from."""
         return plans.Now(self._view(), self._tables, self._method, self._state, self._version, self._gradient,
-                         self._sync, self.optimizer, type(self).__name__)  # fmt: skip
+                         self._sync, self.optimizer, type(self).__name__, self._checks_scale)  # fmt: skip
 
     def _parameters(self) -> list[Tensor]:
         return [p for g in self.optimizer.param_groups for p in g["params"]]
@@ -152,5 +155,6 @@ class Shell(WrappedOptimizer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         if "feasibility_tol" in state:  # pickled by a lexalm whose tolerance was a plain attribute
             state = {**state, "_tol": state.pop("feasibility_tol")}
+        state = {"_checks_scale": False, **state}  # (pickled before the first update checked the scale)
         super().__setstate__(state)
         self._sync = sync_for(self._process_group)

@@ -333,7 +333,8 @@ class ShiftAware(Method[ShiftState]):
         tables = view.tables.then(writes)
         missing = largest(c.gap for n, chunks in results.items() if problem.level_of[n] < stage for c in chunks
                            if c.gap is not None)  # fmt: skip
-        violation = max((float(c.stats.values[1]) for n in level for c in results.get(n, [])), default=0.0)
+        given = [c for n in level for c in results.get(n, []) if c.stats.rows > 0]  # evidence only for rows given
+        violation = max((float(c.stats.values[1]) for c in given), default=math.inf)
         if all(table_rows(problem.blocks[n], tables.shape(n)) == 0 for n in level):  # type: ignore[arg-type]
             return self._freeze(view, tables, state, None, "empty", writes)
         if state.phase == "grow" and violation <= self.witness * tol and missing <= self.witness * tol:

@@ -1,0 +1,126 @@
+"""A newcomer's first mistakes get errors that name the block, what was given and the fix, and reports that explain
+themselves (issue: a newcomer's first hour)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, StagedALM, cones
+from lexalm.report import BlockReport, LevelReport, Report
+
+
+def _box_alm(rows: int = 2000) -> HierarchicalALM:
+    w = torch.zeros(3, requires_grad=True)
+    return HierarchicalALM(
+        torch.optim.Adam([w], lr=0.01), [ConstraintBlock("box", cones.Box(-1.0, 1.0), shape=(rows,))]
+    )
+
+
+def test_a_minibatch_residual_without_its_index_is_told_to_give_rows_and_index():
+    alm = _box_alm()
+    with pytest.raises(ValueError, match=r"block 'box': residual has shape \(100,\).*\(2000,\).*pair \(rows, index\)"):
+        alm.lagrangian(torch.zeros(()), {"box": torch.zeros(100)})
+    assert alm.outer_iteration == 0
+    alm.lagrangian(torch.zeros(()), {"box": (torch.zeros(100), torch.arange(100))})  # the fix works
+
+
+def test_a_residual_of_another_shape_gets_no_minibatch_hint():
+    alm = _box_alm(10)
+    with pytest.raises(ValueError, match=r"shape \(12,\), the block's shape is \(10,\)$"):  # more rows: no minibatch
+        alm.lagrangian(torch.zeros(()), {"box": torch.zeros(12)})
+
+
+def test_staged_alm_refuses_a_method_naming_the_fix():
+    x = torch.zeros(1, requires_grad=True)
+    with pytest.raises(TypeError, match=r"StagedALM takes no method=.*HierarchicalALM\(optimizer, blocks"):
+        StagedALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("a", cones.Zero(), shape=(1,))], method=IALM())
+
+
+def test_a_table_that_cannot_fit_is_refused_before_allocation_with_its_size():
+    x = torch.zeros(1, requires_grad=True)
+    block = ConstraintBlock("box", cones.Box(-1.0, 1.0), shape=(10**12,))
+    # 10^12 rows x 4 bytes x 3 tables (the default's multipliers, shifts and estimates) = 1.2e13 bytes
+    with pytest.raises(ValueError, match=r"block 'box': shape \(1000000000000,\) takes 1\.2e\+13 bytes"):
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block])
+    with pytest.raises(ValueError, match=r"takes 4e\+12 bytes in its 1 per-row table"):  # the paper's: multipliers only
+        HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block], method=IALM())
+
+
+def _level(status: str, error: float) -> LevelReport:
+    b = BlockReport("cap", 0, 0, 150.0, 3, 0.5, 0.4, 0.3, 0.2, 1.0)
+    return LevelReport(0, 0, (b,), status, 0.277, error, 0.1, error)
+
+
+def test_a_level_without_a_fit_says_no_estimate_yet():
+    text = str(Report(1, (_level("not settled", float("inf")),), 1e-3, "last update"))
+    assert "its limit no estimate yet" in text and "± inf" not in text
+
+
+def test_the_status_line_says_its_interval_is_the_largest_row_s():
+    text = str(Report(9, (_level("infeasible", 0.01),), 1e-3, "last update"))
+    # the table's shift 2-norm 0.3 beside the largest row's 0.2 and the limit 0.277 ± 0.01 of that largest row
+    assert "(shift ≈ 0.3, 2-norms over its rows); largest row shift 0.2, its limit 0.277 ± 0.01" in text
+    assert "the interval is the largest row's" in text
+
+
+def _one_block(scale: float, **kw) -> tuple[torch.Tensor, HierarchicalALM]:
+    x = torch.zeros(2, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [ConstraintBlock("cap", cones.Nonpositive(), shape=(2,))], **kw)
+    return torch.tensor([1.0, -1.0]) * scale, alm
+
+
+SMALL = r"every block's residuals are at most 0\.001, within 10"
+LARGE = r"block\(s\) \['cap'\] have residuals up to 1e\+04, over 1e\+06"
+
+
+@pytest.mark.parametrize(("scale", "says"), [(1e-3, SMALL), (1e4, LARGE)])
+def test_a_residual_scale_that_makes_the_default_tolerance_meaningless_is_warned_once(scale, says):
+    r, alm = _one_block(scale)
+    with pytest.warns(UserWarning, match=says + r" times the default feasibility_tol=0\.001"):
+        alm.update_multipliers({"cap": r})
+    assert alm.outer_iteration == 1
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        alm.update_multipliers({"cap": r})  # the first update only
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.05, 1e2])
+def test_residuals_of_a_sensible_scale_give_no_warning(scale):
+    import warnings
+
+    r, alm = _one_block(scale)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        alm.update_multipliers({"cap": r})
+
+
+def test_a_tolerance_given_is_never_second_guessed():
+    import warnings
+
+    r, alm = _one_block(1e-3, feasibility_tol=1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        alm.update_multipliers({"cap": r})
+
+
+def test_an_update_without_rows_of_the_open_level_is_no_witness_of_its_feasibility():
+    """x <= 1 (level 0) over x >= 2 on 4 rows (level 1, infeasible by 1 at x = 0): level 0 is read feasible at the
+    first update (x = 0 satisfies it), then an update that gives none of level 1's rows says nothing of level 1
+    (before: the largest violation of zero rows, 0, froze it "feasible")."""
+    import warnings
+
+    x = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("a", cones.Nonpositive(), priority=0, shape=(1,)),
+        ConstraintBlock("b", cones.Nonnegative(), priority=1, shape=(4,))])  # fmt: skip
+    none = (torch.zeros(0), torch.zeros(0, dtype=torch.long))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (no gradients: no step ran)
+        alm.update_multipliers({"a": x.detach() - 1, "b": x.detach().expand(4) - 2})
+        assert [(k, why) for k, _, why in alm.method_state.freezes] == [(0, "witness")]
+        alm.update_multipliers({"a": x.detach() - 1, "b": none})
+    assert [(k, why) for k, _, why in alm.method_state.freezes] == [(0, "witness")]  # level 1 still open
+    assert alm.report().info.open_level == 1
