@@ -16,9 +16,9 @@ quickstart: $(PY)
 	$(PY) -m pip install -q -e .
 	$(PY) examples/quickstart.py
 
-test: $(PY)
+test: $(PY)  # the whole suite, in one pytest worker per core (pytest-xdist), each with one torch thread
 	$(PY) -m pip install -q -e ".[test]"
-	$(PY) -m pytest
+	OMP_NUM_THREADS=1 $(PY) -m pytest -n auto
 
 # The unit run: every module's unit tests and the doctests, about a minute on 2 CPU cores. It leaves out the tests
 # marked slow (tests/conftest.py's SLOW: seconds each): test_convergence.py and test_practical.py whole; the

@@ -17,7 +17,7 @@ def _box_alm(rows: int = 2000) -> HierarchicalALM:
     )
 
 
-def test_a_minibatch_residual_without_its_index_is_told_to_give_rows_and_index():
+def test_a_minibatch_residual_without_its_index_is_told_to_give_its_index():
     alm = _box_alm()
     with pytest.raises(ValueError, match=r"block 'box': residual has shape \(100,\).*\(2000,\).*pair \(rows, index\)"):
         alm.lagrangian(torch.zeros(()), {"box": torch.zeros(100)})

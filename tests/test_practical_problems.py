@@ -92,7 +92,7 @@ def _mean_row(D: np.ndarray, mask: torch.Tensor) -> np.ndarray:
     return D[mask.numpy()].mean(0)
 
 
-def test_the_logistic_problem_against_slsqp_and_hand_bounds():
+def test_the_logistic_problem_s_answer_agrees_with_an_independent_solve():
     """Levels 0-1 are feasible (z = -0.3 everywhere: a bias alone meets the box, the band and the budget); level 2
     is not: under the budget and the box, mean_pos >= 1.8 needs a positive-mean shortfall of at least
     1.8 - (-0.3 + 2 (1 - p)) / p (p the positives' share); SLSQP on the 6 parameters, with the two targets' shortfalls
@@ -128,7 +128,7 @@ def test_the_logistic_problem_against_slsqp_and_hand_bounds():
     assert out.fun == pytest.approx(e.objective, rel=1e-5)
 
 
-def test_the_box_regression_against_slsqp_and_hand_bounds():
+def test_the_box_regression_s_answer_agrees_with_an_independent_solve():
     """w = 0 meets the box and the group-mean equality (levels 0-1 feasible); the box caps every mean at 1 in size,
     so the targets 1.3 and -1.3 miss by at least 0.3 each (least violation >= 0.3 sqrt 2); SLSQP (a least-squares
     problem in the 5 parameters under the box and the equality) finds the cascade's least violation at the

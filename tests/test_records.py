@@ -75,7 +75,7 @@ def test_a_record_dumps_to_plain_values_that_torch_load_reads_with_weights_only(
     assert again["tags"] == ["y", "z"] and again["by_level"][1]["ratio"] == math.inf
 
 
-def test_a_record_round_trips_and_its_tensors_are_copies():
+def test_a_record_round_trips_through_copies_of_its_tensors():
     record = _outer()
     saved = records.dump(record)
     back = records.load(Outer, saved, "rec", WHERE)
@@ -129,7 +129,7 @@ def test_each_kind_of_wrong_input_is_named_by_its_path(saved, message):
         records.load(Outer, saved, "rec", WHERE)
 
 
-def test_inf_and_nan_only_where_the_field_is_marked():
+def test_a_non_finite_float_loads_only_where_its_field_is_marked():
     saved = _with(by_level={1: {"count": 0, "ratio": math.nan}, 2: {"count": 0, "ratio": -math.inf}})
     loaded = records.load(Outer, saved, "rec", WHERE)
     assert math.isnan(loaded.by_level[1].ratio) and loaded.by_level[2].ratio == -math.inf  # ratio: NONFINITE
@@ -248,7 +248,7 @@ def test_a_malformed_format_2_value_is_named_by_its_format_3_path():
         other.load_state_dict({**shift, "format_version": 4})
 
 
-def test_per_level_caps_and_one_cap_for_every_level_are_the_same_setting():
+def test_equal_per_level_caps_are_the_same_setting_as_one_cap():
     """max_stage_iterations=[9, 9] on two levels is 9 (a format-2 file recorded the list as given)."""
     saved = _fixture("staged")["alm"]
 
