@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
+from . import functional as F
 from ._checks import caller_level
 from .checkpoint import Loading, Writer, check_optimizer_groups, load_outer, read, read_method
 from .chunks import ChunkResult, Chunks, Note, figures
@@ -147,7 +148,7 @@ def settle(now: Now, parsed: Mapping[str, Rows]) -> Plan:
 def evaluate(now: Now, name: str, rows: Rows) -> ChunkResult:
     """The method's evaluation of a chunk for an outer update: new multipliers that overflow are an error."""
     result = now.method.evaluate(now.view, now.state, name, rows)
-    if not bool(torch.isfinite(result.multipliers).all()):
+    if not F.all_finite(result.multipliers):
         raise ValueError(
             f"block {name!r}: the multiplier update at outer iteration i={now.view.outer.iteration} overflows "
             f"{now.view.problem.blocks[name].dtype} (penalty {now.view.penalties.values[name]:g}, largest residual "

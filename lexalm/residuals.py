@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from .block import ConstraintBlock
+from .functional import all_finite
 
 __all__ = ["Residual", "Rows", "check_values", "parse", "table_shape"]
 
@@ -139,8 +140,8 @@ def check_values(block: ConstraintBlock, rows: Rows, context: Callable[[], str] 
         ValueError: naming the block and the offending value.
     """
     where = f"block {block.name!r}"
-    finite = torch.isfinite(rows.values)
-    if not bool(finite.all()):
+    if not all_finite(rows.values):
+        finite = torch.isfinite(rows.values)
         bad = (~finite).reshape(finite.shape[0], -1).any(dim=1).nonzero()[:, 0]
         at = bad if rows.index is None else rows.index[bad]
         more = f"; {context()}" if context is not None else ""
