@@ -124,3 +124,21 @@ def test_an_update_without_rows_of_the_open_level_is_no_witness_of_its_feasibili
         alm.update_multipliers({"a": x.detach() - 1, "b": none})
     assert [(k, why) for k, _, why in alm.method_state.freezes] == [(0, "witness")]  # level 1 still open
     assert alm.report().info.open_level == 1
+
+
+def test_a_stalled_solver_is_not_read_as_a_calm_infeasible_level():
+    """x <= 1 (level 0, feasible) over x >= 2 (level 1) with the solver stuck at x = 1.5: every update sees the same
+    residuals, so level 0's shift estimate (its violation 0.5) is bit-identical from update to update. Before, that
+    window passed as calm, was held and froze level 0 "infeasible" by 0.5 at update 7; a stalled solver is no
+    evidence."""
+    import warnings
+
+    x = torch.full((1,), 1.5, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("a", cones.Nonpositive(), priority=0, shape=(1,)),
+        ConstraintBlock("b", cones.Nonnegative(), priority=1, shape=(1,))])  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (no gradients: no step ran)
+        for _ in range(12):
+            alm.update_multipliers({"a": x.detach() - 1, "b": x.detach() - 2})
+    assert alm.method_state.freezes == () and alm.report().levels[0].status != "infeasible"

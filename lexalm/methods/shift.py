@@ -390,7 +390,9 @@ def unit(view: View) -> float:
 def _calm(snaps: tuple[Mapping[str, Tensor], ...], window: int, tol: float, rtol: float,
           missing: float) -> Calm | None:  # fmt: skip
     """Calm: over the last ``window`` snaps, the level's shift norm within ``max(tol, rtol * mean)`` of its mean,
-    and the levels above missing by at most as much; the shifts to freeze are the snaps' mean per entry."""
+    and the levels above missing by at most as much; the shifts to freeze are the snaps' mean per entry. A window
+    whose norms are bit-identical and not 0 is a solver that stopped moving (float32 LBFGS repeats its iterate),
+    not a settled estimate: no verdict comes of it."""
     if len(snaps) < window:
         return None
     use = snaps[-window:]
@@ -398,6 +400,6 @@ def _calm(snaps: tuple[Mapping[str, Tensor], ...], window: int, tol: float, rtol
     mean = sum(norms) / len(norms)
     spread = max(norms) - min(norms)
     tau = max(tol, rtol * mean)
-    if spread > tau or missing > tau:
+    if spread > tau or missing > tau or (spread == 0.0 and mean > 0.0):  # bit-identical: a stalled solver, not calm
         return None
     return Calm({n: torch.stack([s[n] for s in use]).mean(0) for n in use[0]}, spread)
