@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ from lexalm import IALM, ConstraintBlock, HierarchicalALM, StagedALM, cones, sch
 
 from .config import AccRows, Config
 from .constraints import braking_residual, total_acc_residual
-from .dataset import replay_buffer
+from .dataset import load_or_generate, replay_buffer
 from .env import OBS_DIM
 
 METHODS = ("hierarchical", "acc_only", "flat", "lexalm")
@@ -460,3 +461,23 @@ def train(
             atomic_save(run.checkpoint(record), ckpt)
     bar.close()
     return run.policy, alm, run.history
+
+
+def train_in_worker(
+    method: str, cfg: Config, seed: int, dataset: Path, ckpt: Path, resume: bool, device: str, threads: int
+) -> None:
+    """Train ``method`` in a worker process of its own (``python -m examples.toy_car --jobs N``, N > 1).
+
+    The worker reads the dataset from the cache at ``dataset`` (its parent wrote it before starting any worker), runs
+    ``threads`` torch threads, and logs one line per outer iteration on stderr, each line naming ``method`` (no bar).
+    What it leaves is the checkpoint at ``ckpt``, written after every outer iteration as :func:`train` writes it:
+    the parent loads the finished one (``train(..., resume=True)`` returns without a step) and evaluates it.
+    """
+    torch.set_num_threads(threads)
+    prefix = f"{method}: "
+
+    def log(msg: str) -> None:
+        print(msg if msg.startswith(prefix) else prefix + msg, file=sys.stderr, flush=True)
+
+    data = Data.build(load_or_generate(cfg, dataset, cfg.demos, seed, log).to(device))
+    train(method, data, cfg, seed, ckpt=ckpt, resume=resume, progress=False, log=log)
