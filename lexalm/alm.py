@@ -72,8 +72,8 @@ class HierarchicalALM(Shell):
             within it reads feasible; :mod:`lexalm.status`) and the default method's units (its penalties scale
             with :math:`(10^{-3}/\text{tol})^2`, so residuals and ``feasibility_tol`` scaled together give the same
             iterates). Give it in your residuals' units: the default (``None``: 1e-3) suits residuals of order 1,
-            and the first update warns where every block's residuals are within 10 times it, or a block's above
-            1e6 times it.
+            and the first :meth:`lagrangian` (not compiled) warns where every block's residuals at the start are
+            within 10 times it, or a block's above 1e6 times it.
         check_values: Also check values (NaN/Inf, index range, duplicates) in
             :meth:`lagrangian`. Off by default: the checks synchronize with the
             device at every step. :meth:`update_multipliers` always checks.
@@ -153,8 +153,9 @@ class HierarchicalALM(Shell):
     def feasibility_tol(self, value: object) -> None:
         raise AttributeError(
             f"feasibility_tol is fixed at construction ({self._tol:g}): it is the status rule's tolerance and the "
-            "default method's units, in which its penalties and evidence are kept; build a new HierarchicalALM "
-            f"with feasibility_tol={value!r} (and load_state_dict from this one, if the problem is the same)"
+            "default method's units, in which its penalties, evidence and statuses are kept; build a new "
+            f"HierarchicalALM with feasibility_tol={value!r} and start its run afresh (a state dict records the "
+            "tolerance and loads only into an ALM of the same)"
         )
 
     @property
@@ -225,6 +226,8 @@ class HierarchicalALM(Shell):
                 check_values(self._problem.blocks[name], rows)
         if self._settled is None:  # the weights settle the first time every shape is known
             self._apply(plans.settle(self._now(), parsed))
+        if not torch.compiler.is_compiling() and self._checks_scale:  # once, eager: the residuals' scale at the start
+            warn(self._apply(plans.scale(self._now(), parsed)))
         view, method, state, problem = self._view(), self._method, self._state, self._problem
         total = method.objective_term(view, state, objective.reshape(()))
         for name, rows in parsed.items():

@@ -349,22 +349,27 @@ def check_optimizer_groups(optimizer: torch.optim.Optimizer, saved: Mapping[str,
 
 
 class Writer(NamedTuple):
-    """Who writes a state dict: the ALM's class, its method's name and its base optimizer's class."""
+    """Who writes a state dict: the ALM's class, its method's name, its base optimizer's class and its tolerance (the
+    status rule's and the default method's units: the statuses, evidence and penalties a run gathered are in it)."""
 
     cls: str
     method: str
     optimizer: str
+    tol: float = 1e-3
 
-    def entries(self) -> dict[str, str]:
+    def entries(self) -> dict[str, Any]:
         """How a state dict records them."""
-        return {"method": self.cls, "algorithm": self.method, "optimizer_class": self.optimizer}
+        return {"method": self.cls, "algorithm": self.method, "optimizer_class": self.optimizer,
+                "feasibility_tol": self.tol}  # fmt: skip
 
     def mismatches(self, state: Mapping[str, Any]) -> list[str]:
-        """What of them a state dict says otherwise (older ones, without a method's name or an optimizer's class:
-        the method their class always had, and the optimizer unchecked)."""
+        """What of them a state dict says otherwise (older ones, without a method's name, an optimizer's class or a
+        tolerance: the method their class always had, the optimizer and the tolerance unchecked)."""
         method = state.get("algorithm", "Stages" if state.get("method") == "StagedALM" else "IALM")
         optimizer = state.get("optimizer_class", self.optimizer)
-        pairs = (("method", method, self.method), ("base optimizer", optimizer, self.optimizer))
+        tol = state.get("feasibility_tol", self.tol)
+        pairs = (("method", method, self.method), ("base optimizer", optimizer, self.optimizer),
+                 ("feasibility_tol", tol, self.tol))  # fmt: skip
         return [f"its {what} is {theirs!r}, this one's {ours!r}" for what, theirs, ours in pairs if theirs != ours]
 
 

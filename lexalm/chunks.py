@@ -49,14 +49,11 @@ class Chunks:
         results: Each block's evaluated chunks.
         pending: Under ``torch.distributed``, each block's dense residual, to be averaged over the ranks and
             evaluated at commit (``results`` has none for that block yet).
-        largest: Each block's largest absolute residual entry over the chunks given, where the update checks the
-            residuals' scale against the default tolerance (the run's first update; :func:`lexalm.plan.scale_notes`).
     """
 
     shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
     results: dict[str, list[ChunkResult]] = field(default_factory=dict)
     pending: dict[str, Rows] = field(default_factory=dict)
-    largest: dict[str, float] = field(default_factory=dict)
 
     def names(self) -> set[str]:
         return set(self.results) | set(self.pending)

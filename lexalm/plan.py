@@ -58,6 +58,8 @@ class Plan:
         method: The method's new state (:data:`KEEP`: unchanged).
         penalties: The penalties in force from now on (``None``: unchanged).
         inner: Whether a new inner loop begins (an update or a load): the steps' gradient is forgotten.
+        scale_checked: Whether the residuals' scale has been checked against the default tolerance (the first
+            ``lagrangian``'s, :func:`scale`): it is not checked again.
         notes: The warnings to give once it is written.
     """
 
@@ -72,6 +74,7 @@ class Plan:
     penalties: Mapping[str, float] | None = None
     inner: bool = False
     notes: tuple[Note, ...] = ()
+    scale_checked: bool = False
 
 
 @dataclass(frozen=True)
@@ -98,7 +101,7 @@ class Now:
     sync: Sync | None
     optimizer: Optimizer
     name: str
-    checks_scale: bool = False  # the tolerance is the default: the first update checks the residuals' scale
+    checks_scale: bool = False  # the tolerance is the default and the residuals' scale is not checked yet
 
     def in_force(self, state: Any, i: int, settled: Settled | None) -> dict[str, float]:
         """The method's penalties at outer iteration ``i`` with ``state`` (``settled``'s schedules where it settles
@@ -118,8 +121,9 @@ class Now:
                 "residuals; try a smaller learning rate")  # fmt: skip
 
     def writer(self) -> Writer:
-        """Who writes this ALM's state dicts (its class, its method's name, its base optimizer's class)."""
-        return Writer(self.name, self.method.name, type(self.optimizer).__name__)
+        """Who writes this ALM's state dicts (its class, its method's name, its base optimizer's class, its
+        tolerance)."""
+        return Writer(self.name, self.method.name, type(self.optimizer).__name__, self.view.feasibility_tol)
 
     def records(self, i: int, schedules: Mapping[str, Schedule]) -> dict[str, dict[str, Any]]:
         """What a checkpoint at outer iteration ``i`` says of each block (its penalty by ``schedules``)."""
@@ -187,8 +191,7 @@ def update(now: Now, chunks: Chunks) -> Plan:
     penalties = now.in_force(advance.state, outer.iteration, settled)
     warn(settled)  # before the writes: an error changes nothing
     return Plan(now.version, shapes=dict(chunks.shapes), settled=settled, writes=(*writes, *advance.writes),
-                outer=outer, method=advance.state, penalties=penalties, inner=True,
-                notes=(*scale_notes(chunks.largest, view.feasibility_tol), *advance.notes))  # fmt: skip
+                outer=outer, method=advance.state, penalties=penalties, inner=True, notes=advance.notes)  # fmt: skip
 
 
 def load(now: Now, state_dict: Mapping[str, Any]) -> Plan:
@@ -244,11 +247,21 @@ SMALL, LARGE = 10.0, 1e6
 residual within ``SMALL`` times it, or a block's above ``LARGE`` times it."""
 
 
+def scale(now: Now, parsed: Mapping[str, Rows]) -> Plan:
+    """The first :meth:`~lexalm.HierarchicalALM.lagrangian`'s check of the residuals' scale against the default
+    tolerance, at the iterate the run starts from (after an inner loop a satisfied equality is as small as the
+    tolerance, whatever its units): the flag that it was checked, and its warning (:func:`scale_notes`). One host
+    sync, once."""
+    given = {n: r.values.detach().abs().amax() for n, r in parsed.items() if r.values.numel()}
+    tops = dict(zip(given, torch.stack(list(given.values())).double().tolist())) if given else {}
+    return Plan(now.version, notes=scale_notes(tops, now.view.feasibility_tol), scale_checked=True)
+
+
 def scale_notes(largest: Mapping[str, float], tol: float) -> tuple[Note, ...]:
-    """The warning of a first update whose residuals make the default tolerance meaningless (``largest``: each
-    block's largest absolute residual; empty: not checked): every block's within ``SMALL * tol`` (but not all 0: the
-    tolerance is as large as the problem, and a level violated by several times its residuals reads feasible), or
-    a block's above ``LARGE * tol`` (a tolerance a millionth of the residuals, which no noisy inner loop meets)."""
+    """The warning of residuals that make the default tolerance meaningless (``largest``: each block's largest
+    absolute residual at the start): every block's within ``SMALL * tol`` (but not all 0: the tolerance is as large
+    as the problem, and a level violated by several times its residuals reads feasible), or a block's above
+    ``LARGE * tol`` (a tolerance a millionth of the residuals, which no noisy inner loop meets)."""
     if not largest:
         return ()
     huge = sorted(n for n, v in largest.items() if v > LARGE * tol)
@@ -259,8 +272,8 @@ def scale_notes(largest: Mapping[str, float], tol: float) -> tuple[Note, ...]:
         what = f"every block's residuals are at most {top:.3g}, within {SMALL:g} times"
     else:
         return ()
-    return ((f"{what} the default feasibility_tol={tol:g} at the first update: the tolerance is in the residuals' "
-             "units (the status rule's, and the default method's penalties are scaled by it); give "
+    return ((f"{what} the default feasibility_tol={tol:g} at the start: the tolerance is in the residuals' units "
+             "(the status rule's; under the default method its penalties are scaled by it too); give "
              "HierarchicalALM(..., feasibility_tol=...) in your residuals' units, e.g. 1e-3 of their typical size",
              UserWarning),)  # fmt: skip
 

@@ -356,7 +356,8 @@ class Report:
 
 
 def _limit(value: float, error: float) -> str:
-    """A fitted limit with its uncertainty, or "no estimate yet" where the rule has none (too few updates)."""
+    """A fitted limit with its uncertainty, or "no estimate yet" where there is none: too few updates for the status
+    rule's fit, or a level whose shift a staged method has not frozen yet (the open level, and those below it)."""
     return (
         "no estimate yet" if not (math.isfinite(value) and math.isfinite(error)) else f"{_num(value)} ± {_num(error)}"
     )

@@ -42,8 +42,8 @@ class Shell(WrappedOptimizer):
         device: Where the tables live.
         tol: The tolerance (the status rule's and the default method's units).
         process_group: As :class:`~lexalm.HierarchicalALM`'s.
-        checks_scale: Whether the first update warns where the residuals' scale makes ``tol`` meaningless (the
-            tolerance is the default, not given; :func:`lexalm.plan.scale_notes`).
+        checks_scale: Whether the first ``lagrangian`` warns where the residuals' scale makes ``tol`` meaningless
+            (the tolerance is the default, not given; :func:`lexalm.plan.scale`).
     """
 
     def __init__(
@@ -106,10 +106,15 @@ class Shell(WrappedOptimizer):
                 self._penalties.set(plan.penalties)
             if plan.inner:
                 self._gradient = None
+            if plan.scale_checked:
+                self._checks_scale = False
         return list(plan.notes)
 
     def to(self, device: torch.device | str) -> Shell:
         """Move the multiplier tables (not the parameters) to ``device``; returns ``self``."""
+        if isinstance(device, torch.dtype) or not isinstance(device, (torch.device, str, int)):
+            raise TypeError(f"to() moves the tables to a device (a torch.device or a string such as 'cuda'), got "
+                            f"{device!r}; the tables keep each block's dtype (ConstraintBlock(dtype=...))")  # fmt: skip
         torch.empty(0, device=device)  # an unavailable device fails here, before anything moved
         device = torch.device(device)
         self._apply(plans.Plan(self._version, device=device, outer=self._outer.to(device),

@@ -174,9 +174,6 @@ class OuterUpdate:
                 earlier = staged.shapes[name]
                 raise ValueError(f"block {name!r}: shape {rows.shape} differs from an earlier chunk's {earlier}")
             check_values(self._blocks[name], rows, now.diverged)
-            if now.checks_scale and now.view.outer.iteration == 0 and rows.count:
-                top = float(rows.values.detach().abs().amax())
-                staged.largest[name] = max(staged.largest.get(name, 0.0), top)
             if name in staged.names():  # a later chunk of this block: its rows must be new
                 masks[name] = self._unseen(name, rows)
         results = {  # every block of the chunk evaluated (an overflow raises here) before any is staged

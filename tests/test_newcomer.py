@@ -3,6 +3,8 @@ themselves (issue: a newcomer's first hour)."""
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 
@@ -77,40 +79,85 @@ LARGE = r"block\(s\) \['cap'\] have residuals up to 1e\+04, over 1e\+06"
 @pytest.mark.parametrize(("scale", "says"), [(1e-3, SMALL), (1e4, LARGE)])
 def test_a_residual_scale_that_makes_the_default_tolerance_meaningless_is_warned_once(scale, says):
     r, alm = _one_block(scale)
-    with pytest.warns(UserWarning, match=says + r" times the default feasibility_tol=0\.001"):
-        alm.update_multipliers({"cap": r})
-    assert alm.outer_iteration == 1
-    import warnings
-
+    with pytest.warns(UserWarning, match=says + r" times the default feasibility_tol=0\.001 at the start"):
+        alm.lagrangian(torch.zeros(()), {"cap": r})
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        alm.update_multipliers({"cap": r})  # the first update only
+        alm.lagrangian(torch.zeros(()), {"cap": r})  # the first lagrangian only
+        alm.update_multipliers({"cap": r})
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.05, 1e2])
 def test_residuals_of_a_sensible_scale_give_no_warning(scale):
-    import warnings
-
     r, alm = _one_block(scale)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        alm.update_multipliers({"cap": r})
+        alm.lagrangian(torch.zeros(()), {"cap": r})
 
 
 def test_a_tolerance_given_is_never_second_guessed():
-    import warnings
-
     r, alm = _one_block(1e-3, feasibility_tol=1e-3)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        alm.update_multipliers({"cap": r})
+        alm.lagrangian(torch.zeros(()), {"cap": r})
+
+
+def test_an_equality_solved_by_the_first_inner_loop_is_no_sign_of_a_small_scale():
+    """min (w - 2)^2 + (b - 1)^2 s.t. w + b = 3 (a red team's case): the first update sees a residual of ~1e-5, yet
+    the problem's scale is that of its start, -3; the check reads the start."""
+    wb = torch.zeros(2, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.Adam([wb], lr=0.05), [ConstraintBlock("sum", cones.Zero(), shape=(1,))])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        for _ in range(3):
+            for _ in range(300):
+                alm.zero_grad()
+                objective = (wb[0] - 2).square() + (wb[1] - 1).square()
+                alm.lagrangian(objective, {"sum": (wb.sum() - 3).reshape(1)}).backward()
+                alm.step()
+            alm.update_multipliers({"sum": (wb.detach().sum() - 3).reshape(1)})
+    assert abs(float(wb.detach().sum()) - 3) < 1e-3
+
+
+def test_a_checkpoint_of_another_tolerance_is_refused_naming_both():
+    _, saved = _one_block(1.0, feasibility_tol=1e-3)
+    _, other = _one_block(1.0, feasibility_tol=1e-2)
+    with pytest.raises(ValueError, match=r"its feasibility_tol is 0\.001, this one's 0\.01"):
+        other.load_state_dict(saved.state_dict())
+    assert other.outer_iteration == 0
+
+
+def test_to_a_dtype_is_refused_saying_to_moves_devices():
+    _, alm = _one_block(1.0)
+    with pytest.raises(TypeError, match=r"to\(\) moves the tables to a device.*got torch\.float64"):
+        alm.to(torch.float64)
+
+
+def test_an_update_of_some_rows_is_no_witness_of_the_whole_level():
+    """Ten rows x_r <= 1 (level 0) over sum(x) >= 20 (level 1), x at 1.5 but rows 0, 3, 5 at 0.5: an update that
+    gives only those three satisfied rows says nothing of the other seven (a red team's case: before, it froze
+    level 0 "feasible" and the run never reached x = 1)."""
+    x = torch.full((10,), 1.5)
+    x[[0, 3, 5]] = 0.5
+    p = torch.zeros(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([p], lr=0.1), [
+        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(10,)),
+        ConstraintBlock("sum", cones.Nonnegative(), priority=1, shape=(1,))])  # fmt: skip
+    some = torch.tensor([0, 3, 5])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (no gradients: no step ran)
+        alm.update_multipliers({"cap": ((x - 1)[some], some), "sum": (x.sum() - 20).reshape(1)})
+    assert alm.method_state.freezes == ()  # level 0 still open
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        alm.update_multipliers({"cap": (x - 1).clamp(max=0), "sum": (x.sum() - 20).reshape(1)})  # every row, within
+    assert [(k, why) for k, _, why in alm.method_state.freezes] == [(0, "witness")]
 
 
 def test_an_update_without_rows_of_the_open_level_is_no_witness_of_its_feasibility():
     """x <= 1 (level 0) over x >= 2 on 4 rows (level 1, infeasible by 1 at x = 0): level 0 is read feasible at the
     first update (x = 0 satisfies it), then an update that gives none of level 1's rows says nothing of level 1
     (before: the largest violation of zero rows, 0, froze it "feasible")."""
-    import warnings
 
     x = torch.zeros(1, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
@@ -131,7 +178,6 @@ def test_a_stalled_solver_is_not_read_as_a_calm_infeasible_level():
     residuals, so level 0's shift estimate (its violation 0.5) is bit-identical from update to update. Before, that
     window passed as calm, was held and froze level 0 "infeasible" by 0.5 at update 7; a stalled solver is no
     evidence."""
-    import warnings
 
     x = torch.full((1,), 1.5, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [

@@ -333,8 +333,12 @@ class ShiftAware(Method[ShiftState]):
         tables = view.tables.then(writes)
         missing = largest(c.gap for n, chunks in results.items() if problem.level_of[n] < stage for c in chunks
                            if c.gap is not None)  # fmt: skip
-        given = [c for n in level for c in results.get(n, []) if c.stats.rows > 0]  # evidence only for rows given
-        violation = max((float(c.stats.values[1]) for c in given), default=math.inf)
+        # a witness of feasibility needs every row of the level at this update (an update is evidence only for the
+        # rows it gives: a level read from some rows by index is frozen by its calm window and hold instead), read
+        # from the update's figures, which are every rank's under torch.distributed
+        figures = view.outer.figures
+        whole = all(n in figures and figures[n].rows == table_rows(problem.blocks[n], tables.shape(n)) for n in level)
+        violation = max(figures[n].floats().violation_max for n in level) if whole else math.inf
         if all(table_rows(problem.blocks[n], tables.shape(n)) == 0 for n in level):  # type: ignore[arg-type]
             return self._freeze(view, tables, state, None, "empty", writes)
         if state.phase == "grow" and violation <= self.witness * tol and missing <= self.witness * tol:
