@@ -30,7 +30,7 @@ from .method import Method
 from .methods.shift import ShiftAware
 from .problem import Problem
 from .report import Report, build
-from .residuals import Residual, check_values
+from .residuals import Residual, Rows, check_values
 from .schedules import ScheduleWarning, check_hierarchy
 from .shell import Shell
 from .update import OuterUpdate, PreparedLoad, warn
@@ -221,13 +221,7 @@ class HierarchicalALM(Shell):
             got = f"shape {tuple(objective.shape)}" if isinstance(objective, Tensor) else type(objective).__name__
             raise ValueError(f"the objective must be a scalar tensor (reduce the loss first, e.g. .mean()), got {got}")
         parsed = self._parse(residuals)
-        if self.check_values:
-            for name, rows in parsed.items():
-                check_values(self._problem.blocks[name], rows)
-        if self._settled is None:  # the weights settle the first time every shape is known
-            self._apply(plans.settle(self._now(), parsed))
-        if not torch.compiler.is_compiling() and self._checks_scale:  # once, eager: the residuals' scale at the start
-            warn(self._apply(plans.scale(self._now(), parsed)))
+        self._before_terms(parsed)
         view, method, state, problem = self._view(), self._method, self._state, self._problem
         total = method.objective_term(view, state, objective.reshape(()))
         for name, rows in parsed.items():
@@ -235,6 +229,17 @@ class HierarchicalALM(Shell):
                 rows = rows.with_values(self._sync.mean(rows.values))
             total = total + problem.scaled(name, rows, method.term(view, state, name, rows), self._settled.reference)
         return total
+
+    def _before_terms(self, parsed: Mapping[str, Rows]) -> None:
+        """What a :meth:`lagrangian` does before its terms: the values checked if asked, the weights settled the first
+        time every shape is known, and once, eagerly, the residuals' scale checked against the default tolerance."""
+        if self.check_values:
+            for name, rows in parsed.items():
+                check_values(self._problem.blocks[name], rows)
+        if self._settled is None:
+            self._apply(plans.settle(self._now(), parsed))
+        if not torch.compiler.is_compiling() and self._checks_scale:
+            warn(self._apply(plans.scale(self._now(), parsed)))
 
     def update_multipliers(self, residuals: Mapping[str, Residual]) -> None:
         """Algorithm 1's multiplier update for every block, then ``i += 1``.
