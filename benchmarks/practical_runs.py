@@ -251,20 +251,22 @@ def truths(case: Case, method: str) -> list[str]:
 # ----------------------------------------------------------------------------------------------------- targets
 def targets(run: Run, case: Case, oracle: Run | None) -> dict[str, bool | None]:
     """Which targets a run meets (``None``: not applicable): the levels above held, the lowest infeasible level's
-    violation and shift estimate within 10% of the exact least violation, the report's interval around it, the
+    violation and shift estimate within 10% of the exact least violation, the report's interval around its largest
+    row's exact shift, the
     objective within 2% of the exact one, at most 2% above the oracle's on the same seed and loop with the levels
     above held, no wrong definite status from update 10 on, the final statuses right."""
     exact = case.exact
     v = exact.violations[exact.lowest_infeasible]
     ok, mine = run.diverged is None, run.method != "oracle"
     held = ok and all(a <= TOL for a in run.above)
-    limit, error = run.interval
+    limit, error = run.interval  # the report's interval is the largest row's shift (the status rule fits that)
+    row = max(float(exact.shifts[n].abs().max()) for n, _, _ in case.levels[exact.lowest_infeasible])
     beats = oracle is not None and oracle.diverged is None and run.objective <= (1 + OBJECTIVE_TOL) * oracle.objective
     return {
         "held": held,
         "violation": ok and abs(run.violation / v - 1) <= SHIFT_TOL,
         "shift": (ok and abs(run.shift / v - 1) <= SHIFT_TOL) if mine else None,
-        "interval": (ok and abs(limit - v) <= error) if mine else None,
+        "interval": (ok and abs(limit - row) <= error) if mine else None,
         "objective": ok and abs(run.objective / exact.objective - 1) <= OBJECTIVE_TOL,
         "vs oracle": (held and beats) if mine else None,
         "no wrong status": ok and run.wrong_at is None,

@@ -9,7 +9,7 @@ from . import cones, functional, method, methods, schedules
 from .alm import HierarchicalALM
 from .batch import Batch, BatchReport, BatchUpdate
 from .block import ConstraintBlock
-from .methods import IALM, ShiftAware
+from .methods import IALM, Ladder, ShiftAware
 from .report import BlockReport, LevelReport, Report
 from .schedules import ScheduleWarning
 from .staged import StagedALM
@@ -25,6 +25,7 @@ __all__ = [
     "BlockReport",
     "ConstraintBlock",
     "HierarchicalALM",
+    "Ladder",
     "LevelReport",
     "OuterUpdate",
     "Report",

@@ -88,8 +88,8 @@ class HierarchicalALM(Shell):
         >>> import torch
         >>> from lexalm import HierarchicalALM, ConstraintBlock, cones
         >>> x = torch.zeros(2, requires_grad=True)
-        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.002), [  # SGD is stable while lr * 2 * 150 < 2:
-        ...     ConstraintBlock("sum", cones.Zero(), shape=(1,), reduction="sum")])  # the default top penalty 150
+        >>> alm = HierarchicalALM(torch.optim.SGD([x], lr=0.002), [  # SGD is stable while lr * 2 * 30 < 2:
+        ...     ConstraintBlock("sum", cones.Zero(), shape=(1,), reduction="sum")])  # the default top penalty 30
         >>> for _ in range(3):
         ...     for _ in range(100):
         ...         alm.zero_grad()
@@ -223,11 +223,13 @@ class HierarchicalALM(Shell):
         parsed = self._parse(residuals)
         self._before_terms(parsed)
         view, method, state, problem = self._view(), self._method, self._state, self._problem
-        total = method.objective_term(view, state, objective.reshape(()))
+        total, used = method.objective_term(view, state, objective.reshape(())), {}
         for name, rows in parsed.items():
             if self._sync is not None and rows.index is None:  # a dense residual: the same on every rank
                 rows = rows.with_values(self._sync.mean(rows.values))
+            used[name] = rows
             total = total + problem.scaled(name, rows, method.term(view, state, name, rows), self._settled.reference)
+        self._probed(used)
         return total
 
     def _before_terms(self, parsed: Mapping[str, Rows]) -> None:

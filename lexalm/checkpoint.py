@@ -1,7 +1,7 @@
 """Both directions of a checkpoint of a :class:`~lexalm.HierarchicalALM`: what a state dict holds, and what must
 match to load it.
 
-A state dict (format 3, :func:`write`) carries the base optimizer's state, the multipliers, the outer state, and a
+A state dict (format 4, :func:`write`) carries the base optimizer's state, the multipliers, the outer state, and a
 record of every block: its level (which blocks share one, in which order; not the priority numbers, of which only
 the order matters), cone or set (type and parameters), reduction, shape (once known) and penalty at the saved outer
 iteration, and who wrote it (the ALM's class, its method's name, the base optimizer's class). The method's part is
@@ -64,7 +64,7 @@ __all__ = [
     "write",
 ]
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 
 
 def cone_record(cone: ConvexSet) -> dict[str, Any]:
@@ -165,17 +165,20 @@ def _norms(figures: object) -> object:
 
 
 def upgrade(state_dict: Mapping[str, Any], ours: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """A state dict of an older format in format 3 (one of format 3: a shallow copy); writes nothing.
+    """A state dict of an older format in format 4 (one of format 4: a shallow copy); writes nothing.
 
     Format 1 recorded per block only its shape and priority: the levels are derived from the priorities' order, the
     rest is taken from ``ours`` (this ALM's records) and cannot be checked. Format 2 kept the method's state in an
-    entry of its own (:func:`_from_v2`).
+    entry of its own (:func:`_from_v2`). Format 3 had the default's inexact regime of one level at a time
+    (:func:`_from_v3`).
     """
     state = dict(state_dict)
     if state.get("format_version") == 1:
         state = _from_v1(state, ours)
     if state.get("format_version") == 2:
         state = _from_v2(state)
+    if state.get("format_version") == 3:
+        state = _from_v3(state)
     return state
 
 
@@ -212,7 +215,7 @@ def _from_v2(state: dict[str, Any]) -> dict[str, Any]:
     algorithm = state.get("algorithm", "Stages" if state.get("method") == "StagedALM" else "IALM")
     key = OLD_ENTRIES.get(algorithm)
     out = {k: v for k, v in state.items() if k not in OLD_ENTRIES.values()}
-    out["format_version"] = FORMAT_VERSION
+    out["format_version"] = 3
     if key is None:
         return {**out, "method_state": None, "method_settings": None, "method_tables": {}}
     entry = state.get(key)
@@ -229,6 +232,40 @@ def _from_v2(state: dict[str, Any]) -> dict[str, Any]:
                  **{k: entry.get(k) for k in ("exact", "phase", "elastic", "hold", "start", "freezes")}}  # fmt: skip
     tables = {kind: entry[kind] for kind in TABLE_KINDS if kind in entry}
     return {**out, "method_state": saved, "method_settings": settings, "method_tables": tables}
+
+
+OLD_INEXACT = (
+    "this state dict was written by lexalm before 0.6 (format 2 or 3) in the middle of the default method's inexact "
+    "regime, which then found the levels' least violations one level at a time; this lexalm's default holds every "
+    "level at once and keeps other evidence, so the run cannot continue where it stopped. Load the model's weights "
+    "and start the ALM afresh (its multipliers are rebuilt in a few outer updates), or finish the run with the lexalm "
+    "that wrote it"
+)
+
+
+def _from_v3(state: dict[str, Any]) -> dict[str, Any]:
+    """Format 3 in format 4: the default method's state (``ShiftAware``) of its old layout. In the exact regime it
+    continues: the stages as they were, the inexact regime's evidence none (it is not used there again), its settings
+    the exact regime's with the inexact regime's defaults, and no table of rows seen. In the inexact regime it is
+    refused (:data:`OLD_INEXACT`). Anything else is format 4 already."""
+    saved, settings = state.get("method_state"), state.get("method_settings")
+    out = {**state, "format_version": FORMAT_VERSION}
+    if state.get("algorithm") != "ShiftAware" or not isinstance(saved, Mapping) or "phase" not in saved:
+        return out
+    if saved.get("exact") is not True:
+        raise ValueError(OLD_INEXACT)
+    from .methods.ladder import Ladder  # (the methods import this module)
+
+    ladder = {"levels": [], "freezes": []}
+    out["method_state"] = {"stages": saved.get("stages"), "exact": True, "ladder": ladder,
+                           "freezes": saved.get("freezes")}  # fmt: skip
+    if isinstance(settings, Mapping):
+        out["method_settings"] = {**{k: settings.get(k) for k in ("exact_penalty", "window", "rtol")},
+                                  "inexact": records.dump(Ladder().settings())}  # fmt: skip
+    tables = state.get("method_tables")
+    if isinstance(tables, Mapping) and isinstance(tables.get("shifts"), Mapping):
+        out["method_tables"] = {**tables, "seen": dict.fromkeys(tables["shifts"])}
+    return out
 
 
 def _staged_v2(entry: Mapping[str, Any]) -> dict[str, Any]:

@@ -63,6 +63,12 @@ class Sync:
         dist.all_reduce(t, op=dist.ReduceOp.SUM, group=self.group)
         return t.div_(self.world)
 
+    def gather(self, t: Tensor) -> Tensor:
+        """Every rank's ``t`` (the same shape on every rank), stacked in rank order; not differentiable."""
+        out = [torch.empty_like(t) for _ in range(self.world)]
+        dist.all_gather(out, t.contiguous(), group=self.group)
+        return torch.stack(out)
+
     def check_same(self, signature: list) -> None:
         """Raise the same ValueError on every rank unless every rank gives the same ``signature``."""
         everyone: list = [None] * self.world
@@ -93,12 +99,37 @@ class Sync:
         for name, rows in chunks.pending.items():
             results.setdefault(name, []).append(evaluate(name, rows.with_values(self.mean_(rows.values))))
         stats, shared = figures(results), {}
-        for name, chunk in results.items():
+        for name, chunk in list(results.items()):
             if name not in chunks.pending:  # a dense block's are the same on every rank already
                 pairs = [(c.index, c.multipliers) for c in chunk]
                 shared[name] = self.share_rows(current(name, chunks.shapes[name]), pairs, name)  # type: ignore
                 stats[name] = self.reduce_stats(stats[name])
+                if any(c.estimate is not None or c.gap is not None for c in chunk):
+                    results[name] = [self.share_chunks(chunk, shared[name])]
         return results, stats, shared
+
+    def share_chunks(self, chunks: list[ChunkResult], table: Tensor) -> ChunkResult:
+        """An indexed block's chunks of every rank as one (a method's estimates and gaps with every rank's rows, as
+        the multipliers are): the union of their rows, their new multipliers from ``table``. Two all-reduces each of
+        the estimates and the gaps; the rows are distinct over the ranks (:meth:`share_rows` checked)."""
+        rows = table.shape[0]
+        count = torch.zeros(rows, dtype=torch.int32, device=table.device)
+        for c in chunks:
+            count.index_fill_(0, c.index, 1)  # type: ignore[arg-type]
+        dist.all_reduce(count, op=dist.ReduceOp.SUM, group=self.group)
+        union = (count > 0).nonzero()[:, 0]
+
+        def pooled(part: str) -> Tensor | None:
+            given = [(c.index, getattr(c, part)) for c in chunks if getattr(c, part) is not None]
+            if not given:
+                return None
+            out = torch.zeros((rows, *given[0][1].shape[1:]), dtype=given[0][1].dtype, device=table.device)
+            for index, values in given:
+                out.index_copy_(0, index, values)
+            dist.all_reduce(out, op=dist.ReduceOp.SUM, group=self.group)
+            return out.index_select(0, union)
+
+        return ChunkResult(union, table.index_select(0, union), chunks[0].stats, pooled("estimate"), pooled("gap"))
 
     def share_rows(self, values: Tensor, chunks: list[tuple[Tensor, Tensor]], name: str) -> Tensor:
         """The table after every rank writes its ``(index, new)`` rows: one all-reduce of the changes.

@@ -46,6 +46,7 @@ from .status import Decision, history_decisions
 from .tables import TablesView, Write
 
 if TYPE_CHECKING:
+    from .distributed import Sync
     from .report import MethodInfo
 
 __all__ = ["IALM", "Advance", "Method", "View"]  # IALM: its old path (lexalm.methods.ialm)
@@ -66,6 +67,8 @@ class View:
         feasibility_tol: The report's tolerance.
         device: Where the tables live.
         parameters: The base optimizer's parameters, in order (read them, never write them).
+        probe: At an update's :meth:`Method.advance`: what the method's :meth:`Method.probe` measured in the
+            Lagrangian since the last update (``None``: nothing); elsewhere ``None``.
     """
 
     problem: Problem
@@ -76,6 +79,7 @@ class View:
     feasibility_tol: float
     device: torch.device
     parameters: Callable[[], list[Tensor]]
+    probe: Any = None
 
     def schedules(self) -> Mapping[str, Schedule]:
         """The schedules in use: the settled ones, or as given before every shape is known."""
@@ -102,12 +106,14 @@ class Method(ABC, Generic[S]):
         observes_steps: Whether the ALM keeps the squared gradient norm of each step for :meth:`advance`; default no.
         schedules: Whether its penalties follow the blocks' schedules (then ``check_schedules`` checks them);
             default yes.
+        probes: Whether the ALM calls :meth:`probe` in the Lagrangian; default no.
     """
 
     name: str
     tables: tuple[str, ...] = ()
     observes_steps: bool = False
     schedules: bool = True
+    probes: bool = False
 
     @abstractmethod
     def initial(self, problem: Problem) -> S:
@@ -146,6 +152,16 @@ class Method(ABC, Generic[S]):
     def info(self, view: View, state: S) -> MethodInfo | None:
         """Where the method stands, for the report (default: nothing beyond the statuses)."""
         return None
+
+    def probe(self, view: View, state: S, rows: Mapping[str, Rows], before: Any, sync: Sync | None = None) -> Any:
+        """What to measure in the Lagrangian, where the residuals have their graph (a method with ``probes``): called
+        at every eager :meth:`~lexalm.HierarchicalALM.lagrangian` with gradients on (not under ``torch.compile`` or a
+        ``torch.func`` transform) with the rows its terms got (dense ones averaged over the ranks) and what it
+        returned since the last update (``None`` at first; return it unchanged once done); its last result is given
+        to the next :meth:`advance` as ``view.probe``, not checkpointed (a resumed run measures again). Under
+        ``torch.distributed`` every rank calls it alike, and ``sync`` has the collectives: what it returns must be the
+        same on every rank. Default: nothing."""
+        return before
 
     def settings(self) -> Mapping[str, Any] | None:
         """What a state dict records of its settings, compared on a load (its state is only meaningful under them;

@@ -102,6 +102,7 @@ class Now:
     optimizer: Optimizer
     name: str
     checks_scale: bool = False  # the tolerance is the default and the residuals' scale is not checked yet
+    probe: Any = None  # what the method's probe measured since the last update
 
     def in_force(self, state: Any, i: int, settled: Settled | None) -> dict[str, float]:
         """The method's penalties at outer iteration ``i`` with ``state`` (``settled``'s schedules where it settles
@@ -116,9 +117,12 @@ class Now:
     def diverged(self) -> str:
         """What a non-finite residual at an update says besides: where the run is, and the likely cause."""
         penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in self.view.penalties.values.items())
+        rates = sorted({g["lr"] for g in self.optimizer.param_groups if isinstance(g.get("lr"), (int, float))})
+        lr = f" (the base optimizer's lr={', '.join(f'{r:g}' for r in rates)})" if rates else ""
         return (f"at the update after outer iteration i={self.view.outer.iteration}, with the penalties {penalties} "
-                "in force: an inner loop that diverged (a step too long for the penalties) gives non-finite "
-                "residuals; try a smaller learning rate")  # fmt: skip
+                f"in force: an inner loop that diverged (a step{lr} too long for the penalties: a fixed step "
+                "must stay below 2 / the curvature they give) gives non-finite residuals; try a smaller "
+                "learning rate")  # fmt: skip
 
     def writer(self) -> Writer:
         """Who writes this ALM's state dicts (its class, its method's name, its base optimizer's class, its
@@ -186,7 +190,7 @@ def update(now: Now, chunks: Chunks) -> Plan:
     rates = level_rates(problem.levels, problem.blocks, view.penalties.values, rows)
     outer = view.outer.advanced(stats, problem.levels, rates, view.feasibility_tol)
     writes = _multiplier_writes(results, chunks.shapes, shared)
-    after = replace(view, tables=tables.preview(writes), outer=outer, settled=view.settled or settled)
+    after = replace(view, tables=tables.preview(writes), outer=outer, settled=view.settled or settled, probe=now.probe)
     advance = method.advance(after, now.state, results, now.gradient)
     penalties = now.in_force(advance.state, outer.iteration, settled)
     warn(settled)  # before the writes: an error changes nothing

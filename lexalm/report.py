@@ -188,6 +188,7 @@ class LevelReport:
 REASONS = {
     "witness": "read feasible at an update (a witness)",
     "hold": "infeasible, its shift calm over held updates",
+    "certified": "infeasible: its violation stationary given the levels above, then held until they were quiet",
     "empty": "no rows",
     "exact": "settled under exact inner solves",
     "settled": "settled to the stages' tol",

@@ -59,6 +59,7 @@ class Shell(WrappedOptimizer):
         self._version, self._settled, self._outer = 0, None, OuterState()
         self._state = method.initial(problem)
         self._gradient: Tensor | None = None  # the squared gradient norm at the last step, if the method observes it
+        self._probe: Any = None  # what the method's probe measured since the last update (Method.probe)
 
     # ------------------------------------------------------------------ the host side (lexalm.update.Host)
     def host_now(self) -> plans.Now:
@@ -105,7 +106,7 @@ class Shell(WrappedOptimizer):
             if plan.penalties is not None:
                 self._penalties.set(plan.penalties)
             if plan.inner:
-                self._gradient = None
+                self._gradient = self._probe = None
             if plan.scale_checked:
                 self._checks_scale = False
         return list(plan.notes)
@@ -131,6 +132,15 @@ class Shell(WrappedOptimizer):
         return loss
 
     # ------------------------------------------------------------------ reading
+    def _probed(self, parsed: Mapping[str, Rows]) -> None:
+        """The method's probe of a Lagrangian's rows (:meth:`~lexalm.method.Method.probe`): eager (not compiled, not
+        inside a ``torch.func`` transform) and with gradients on; kept, as the step's gradient is, for the next
+        update."""
+        if not self._method.probes or not torch.is_grad_enabled():
+            return
+        if not torch.compiler.is_compiling() and not torch._C._are_functorch_transforms_active():
+            self._probe = self._method.probe(self._view(), self._state, parsed, self._probe, self._sync)
+
     def _view(self) -> View:
         """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""
         return View(self._problem, self._tables.preview(), self._penalties, self._outer, self._settled,
@@ -139,7 +149,7 @@ class Shell(WrappedOptimizer):
     def _now(self) -> plans.Now:
         """The ALM as it stands, read-only: what plans are made from."""
         return plans.Now(self._view(), self._tables, self._method, self._state, self._version, self._gradient,
-                         self._sync, self.optimizer, type(self).__name__, self._checks_scale)  # fmt: skip
+                         self._sync, self.optimizer, type(self).__name__, self._checks_scale, self._probe)  # fmt: skip
 
     def _parameters(self) -> list[Tensor]:
         return [p for g in self.optimizer.param_groups for p in g["params"]]
@@ -160,6 +170,6 @@ class Shell(WrappedOptimizer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         if "feasibility_tol" in state:  # pickled by a lexalm whose tolerance was a plain attribute
             state = {**state, "_tol": state.pop("feasibility_tol")}
-        state = {"_checks_scale": False, **state}  # (pickled before the first update checked the scale)
+        state = {"_checks_scale": False, "_probe": None, **state}  # (pickled before the scale check or probes)
         super().__setstate__(state)
         self._sync = sync_for(self._process_group)

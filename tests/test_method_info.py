@@ -87,20 +87,18 @@ def _train(x, alm, outer=30):
 
 def test_the_default_reports_where_it_stands():
     x, alm = _two_levels()
-    assert alm.report().info == MethodInfo(
-        "level 0 open (its least violation being found, its multipliers updated)", 0, "inexact", (), "ShiftAware"
-    )
+    assert alm.report().info == MethodInfo("every level in force", None, "inexact", (), "ShiftAware")
     _train(x, alm)
     info = alm.report().info
-    assert info.regime == "inexact" and info.open_level is None  # both levels frozen by now
-    assert [f.level for f in info.freezes] == [0, 1] and [f.why for f in info.freezes] == ["witness", "hold"]
-    assert info.freezes == tuple(Freeze(k, i, why) for k, i, why in alm.method_state.freezes)
+    assert info.regime == "inexact" and info.open_level is None  # nothing held at the end
+    assert [(f.level, f.why) for f in info.freezes] == [(1, "certified")]  # level 1 (infeasible by 1) shifted away
+    assert info.freezes == tuple(Freeze(k, i, why) for k, i, why in alm.method_state.ladder.freezes)
     flat = alm.report().to_dict()
     assert "method/open_level" not in flat and flat["method/exact_regime"] == 0.0
-    assert flat["method/level1/frozen_at"] == float(info.freezes[1].iteration)
+    assert flat["method/level1/frozen_at"] == float(info.freezes[0].iteration)
     text = str(alm.report())
-    assert "ShiftAware (inexact regime): every level frozen" in text
-    assert f"level 1 frozen at outer iteration {info.freezes[1].iteration}: infeasible" in text
+    assert "ShiftAware (inexact regime): every level in force; levels [1] shifted by their frozen least" in text
+    assert f"level 1 frozen at outer iteration {info.freezes[0].iteration}: infeasible" in text
 
 
 def test_the_paper_method_reports_no_info():

@@ -42,8 +42,8 @@ def test_staged_alm_refuses_a_method_naming_the_fix():
 def test_a_table_that_cannot_fit_is_refused_before_allocation_with_its_size():
     x = torch.zeros(1, requires_grad=True)
     block = ConstraintBlock("box", cones.Box(-1.0, 1.0), shape=(10**12,))
-    # 10^12 rows x 4 bytes x 3 tables (the default's multipliers, shifts and estimates) = 1.2e13 bytes
-    with pytest.raises(ValueError, match=r"block 'box': shape \(1000000000000,\) takes 1\.2e\+13 bytes"):
+    # 10^12 rows x 4 bytes x 4 tables (the default's multipliers, shifts, estimates and rows seen) = 1.6e13 bytes
+    with pytest.raises(ValueError, match=r"block 'box': shape \(1000000000000,\) takes 1\.6e\+13 bytes"):
         HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block])
     with pytest.raises(ValueError, match=r"takes 4e\+12 bytes in its 1 per-row table"):  # the paper's: multipliers only
         HierarchicalALM(torch.optim.SGD([x], lr=0.1), [block], method=IALM())
@@ -133,10 +133,11 @@ def test_to_a_dtype_is_refused_saying_to_moves_devices():
         alm.to(torch.float64)
 
 
-def test_an_update_of_some_rows_is_no_witness_of_the_whole_level():
+def test_an_update_of_some_rows_is_no_evidence_of_the_whole_level():
     """Ten rows x_r <= 1 (level 0) over sum(x) >= 20 (level 1), x at 1.5 but rows 0, 3, 5 at 0.5: an update that
     gives only those three satisfied rows says nothing of the other seven (a red team's case: before, it froze
-    level 0 "feasible" and the run never reached x = 1)."""
+    level 0 "feasible" and the run never reached x = 1): level 0 reads feasible only once every row was seen within
+    tol."""
     x = torch.full((10,), 1.5)
     x[[0, 3, 5]] = 0.5
     p = torch.zeros(1, requires_grad=True)
@@ -147,14 +148,14 @@ def test_an_update_of_some_rows_is_no_witness_of_the_whole_level():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # (no gradients: no step ran)
         alm.update_multipliers({"cap": ((x - 1)[some], some), "sum": (x.sum() - 20).reshape(1)})
-    assert alm.method_state.freezes == ()  # level 0 still open
+    assert alm.report().levels[0].status == "not settled"  # 3 rows of 10 seen
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         alm.update_multipliers({"cap": (x - 1).clamp(max=0), "sum": (x.sum() - 20).reshape(1)})  # every row, within
-    assert [(k, why) for k, _, why in alm.method_state.freezes] == [(0, "witness")]
+    assert alm.report().levels[0].status == "feasible"
 
 
-def test_an_update_without_rows_of_the_open_level_is_no_witness_of_its_feasibility():
+def test_an_update_without_rows_of_a_level_is_no_evidence_of_its_feasibility():
     """x <= 1 (level 0) over x >= 2 on 4 rows (level 1, infeasible by 1 at x = 0): level 0 is read feasible at the
     first update (x = 0 satisfies it), then an update that gives none of level 1's rows says nothing of level 1
     (before: the largest violation of zero rows, 0, froze it "feasible")."""
@@ -167,10 +168,10 @@ def test_an_update_without_rows_of_the_open_level_is_no_witness_of_its_feasibili
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # (no gradients: no step ran)
         alm.update_multipliers({"a": x.detach() - 1, "b": x.detach().expand(4) - 2})
-        assert [(k, why) for k, _, why in alm.method_state.freezes] == [(0, "witness")]
+        assert [lv.status for lv in alm.report().levels] == ["feasible", "not settled"]
         alm.update_multipliers({"a": x.detach() - 1, "b": none})
-    assert [(k, why) for k, _, why in alm.method_state.freezes] == [(0, "witness")]  # level 1 still open
-    assert alm.report().info.open_level == 1
+    assert [lv.status for lv in alm.report().levels] == ["feasible", "unknown"]  # no rows of level 1 at this one
+    assert alm.method_state.ladder.freezes == ()
 
 
 def test_a_stalled_solver_is_not_read_as_a_calm_infeasible_level():
@@ -187,4 +188,21 @@ def test_a_stalled_solver_is_not_read_as_a_calm_infeasible_level():
         warnings.simplefilter("ignore")  # (no gradients: no step ran)
         for _ in range(12):
             alm.update_multipliers({"a": x.detach() - 1, "b": x.detach() - 2})
-    assert alm.method_state.freezes == () and alm.report().levels[0].status != "infeasible"
+    assert alm.method_state.ladder.freezes == () and alm.report().levels[0].status != "infeasible"
+
+
+def test_a_diverged_inner_loop_is_refused_naming_the_step_size():
+    """SGD at lr 1.5 on an equality of penalty 100 (curvature 100: stable below lr 0.02) blows up; the update that gets
+    its non-finite residuals says which step size and which penalties, and writes nothing."""
+    x = torch.ones(1, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=1.5), [ConstraintBlock("cap", cones.Zero(), shape=(1,))])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(400):
+            alm.zero_grad()
+            alm.lagrangian(x.square().sum() * 0, {"cap": x}).backward()
+            alm.step()
+    assert not torch.isfinite(x).all()
+    with pytest.raises(ValueError, match=r"a step \(the base optimizer's lr=1\.5\) too long for the penalties"):
+        alm.update_multipliers({"cap": x.detach()})
+    assert alm.outer_iteration == 0

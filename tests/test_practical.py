@@ -4,6 +4,8 @@ The whole table over seeds and loops is benchmarks/practical.py's (docs/source/t
 
 from __future__ import annotations
 
+import statistics
+
 import pytest
 import torch
 from practical import PROBLEMS, outcome, train
@@ -62,20 +64,29 @@ def test_a_noisy_feasible_level_is_never_called_infeasible():
 
 def test_the_default_s_multipliers_stop_growing_once_the_floor_s_shift_is_frozen():
     """lexalm's default (ShiftAware) on the quickstart, three seeds: the floor's shift within 10% of sqrt(26) 0.3 and
-    read infeasible, no final status wrong, and once the floor's shift is frozen its multipliers stop growing (the
-    paper's IALM's grow every update: by 4-9% per 10 updates on these problems). What it does not reach here is in
-    benchmarks/practical.py's table (docs/source/theory.rst): the cap at 1e-3 on every seed, the objective within 2%."""
+    read infeasible, no final status wrong, and once the floor is certified and shifted the multipliers are flat over
+    the run's last third (the paper's IALM's grow every update: by 4-9% per 10 updates on these problems). What it
+    does not reach here is in benchmarks/practical.py's table (docs/source/theory.rst): the cap at 1e-3 on every
+    seed, the objective within 2%."""
     problem = PROBLEMS["quickstart"]()
     for seed in (0, 1, 2):
         alm, reports, _ = train(problem, seed=seed)
         o = outcome(problem, reports)
         assert abs(o["shift_error"]) <= 0.1, seed
         assert o["verdict"] != "wrong" and o["statuses"][1] == "infeasible", (seed, o["statuses"])
-        frozen = [i for level, i, _ in alm.method_state.freezes if level == 1]
-        assert frozen and frozen[0] <= 20, (seed, alm.method_state.freezes)
-        assert not growing(reports, frozen[0]), seed
+        frozen = [i for level, i, _ in alm.method_state.ladder.freezes if level == 1]
+        assert frozen and frozen[0] <= 20, (seed, alm.method_state.ladder.freezes)
+        assert flat(reports), seed
     _, paper, _ = train(problem, seed=0, method=IALM())
     assert growing(paper, 11)  # the paper's method, for contrast: its multipliers grow to the end
+
+
+def flat(reports: list) -> bool:
+    """Whether the multipliers' norm (both levels) is flat over the last third of the run: its median over the last 5
+    updates within 10% of its median over the 5 before (after the freeze the levels' multipliers start again from 0
+    and settle; a median, as one noisy update can spike it)."""
+    norms = [sum(lv.multiplier_norm for lv in r.levels) for r in reports]
+    return statistics.median(norms[-5:]) <= 1.1 * statistics.median(norms[-10:-5])
 
 
 def growing(reports: list, frozen: int) -> bool:

@@ -174,11 +174,11 @@ def _fixture(name):
     return torch.load(DATA / f"format2_{name}.pt", weights_only=True)
 
 
-@pytest.mark.parametrize("name", ["staged", "shift", "exact"])
+@pytest.mark.parametrize("name", ["staged", "exact"])
 def test_a_format_2_state_dict_continues_as_the_code_that_wrote_it_continued(name):
-    """StagedALM mid-stage (its pin and calm window), the default ShiftAware mid-hold (Adam, float32: inexact) and
-    in its exact regime (LBFGS: its pin): loaded here and continued, every iterate and the state at the end equal
-    those of the code before format 3, bit for bit."""
+    """StagedALM mid-stage (its pin and calm window) and the default ShiftAware in its exact regime (LBFGS: its pin):
+    loaded here and continued, every iterate and the state at the end equal those of the code before format 3, bit
+    for bit."""
     fixture, runs = _fixture(name), _runs()
     assert fixture["alm"]["format_version"] == 2
     got, want = runs.continued(name, fixture["alm"], fixture["x"]), fixture["continued"]
@@ -188,6 +188,17 @@ def test_a_format_2_state_dict_continues_as_the_code_that_wrote_it_continued(nam
     if name == "staged":
         assert got["stage"] == want["stage"] and got["stage_ends"] == want["stage_ends"] == [2, 10]
         assert all(torch.equal(got["shifts"][n], want["shifts"][n]) for n in want["shifts"])
+
+
+def test_an_old_state_dict_of_the_default_s_inexact_regime_is_refused_saying_why():
+    """The default mid-hold under Adam (float32: its inexact regime of one level at a time, before 0.6): this
+    version's inexact regime keeps other evidence, so it cannot continue; the refusal says so and what to do, and
+    changes nothing."""
+    runs, saved = _runs(), _fixture("shift")["alm"]
+    _, alm = runs.start("shift")
+    with pytest.raises(ValueError, match=r"before 0\.6 \(format 2 or 3\) in the middle of the default method's"):
+        alm.load_state_dict(saved)
+    assert alm.outer_iteration == 0 and alm.method_state.ladder.freezes == ()
 
 
 def test_a_format_2_staged_state_reads_as_written():
@@ -205,8 +216,8 @@ def test_a_format_2_staged_state_reads_as_written():
         False, False]  # fmt: skip
     assert len(state.progress.window) == 2 and torch.equal(state.progress.window[1]["low"], old["window"][1]["low"])
     assert state.progress.grad == old["evidence"]["grad"] and state.progress.missing == math.inf
-    again = alm.state_dict()  # format 3: the same state, in the records' layout
-    assert again["format_version"] == 3 and again["method_state"]["ends"] == [2]
+    again = alm.state_dict()  # format 4: the same state, in the records' layout
+    assert again["format_version"] == 4 and again["method_state"]["ends"] == [2]
     assert again["method_settings"] == {**old["settings"]} and set(again["method_tables"]) == {"shifts", "estimates"}
     assert again["method_state"]["pin"]["combination"]["high"].tolist() == [1.0, -1.0]
 
@@ -234,18 +245,17 @@ def test_a_malformed_format_2_value_is_named_by_its_format_3_path():
     with pytest.raises(ValueError, match=r"^state dict method_state\.progress\.grad_max must be a float, got 'x'$"):
         alm.load_state_dict({**saved, "stages": {**saved["stages"], "evidence": evidence}})
     assert alm.outer_iteration == 0 and alm.stage == 0
-    shift = _fixture("shift")["alm"]
-    _, other = runs.start("shift")
-    with pytest.raises(ValueError, match=r"^state dict method_state\.phase must be one of 'grow', 'hold', got 'held'"):
-        other.load_state_dict({**shift, "shift_aware": {**shift["shift_aware"], "phase": "held"}})
-    with pytest.raises(ValueError, match=r"method_state.elastic levels \[0, 1\] must be frozen ones \(before stage 1"):
-        other.load_state_dict({**shift, "shift_aware": {**shift["shift_aware"], "elastic": [0, 1]}})
-    settings = {**shift["shift_aware"]["settings"], "window": 5}
+    exact = _fixture("exact")["alm"]
+    _, other = runs.start("exact")
+    stages = {**exact["shift_aware"]["stages"], "stage": "one"}
+    with pytest.raises(ValueError, match=r"^state dict method_state\.stages\.stage must be an int, got 'one'"):
+        other.load_state_dict({**exact, "shift_aware": {**exact["shift_aware"], "stages": stages}})
+    settings = {**exact["shift_aware"]["settings"], "window": 5}
     with pytest.raises(ValueError, match=r"ran with other settings: window 5 there, 4 here"):
-        other.load_state_dict({**shift, "shift_aware": {**shift["shift_aware"], "settings": settings}})
+        other.load_state_dict({**exact, "shift_aware": {**exact["shift_aware"], "settings": settings}})
     assert other.outer_iteration == 0
-    with pytest.raises(ValueError, match="format version 4; this lexalm reads versions 1 to 3"):
-        other.load_state_dict({**shift, "format_version": 4})
+    with pytest.raises(ValueError, match="format version 5; this lexalm reads versions 1 to 4"):
+        other.load_state_dict({**exact, "format_version": 5})
 
 
 def test_equal_per_level_caps_are_the_same_setting_as_one_cap():

@@ -206,12 +206,12 @@ def _adam_outer(x, alm, outer: int):
 
 def test_under_adam_an_infeasible_level_s_multipliers_stop_growing_once_its_shift_is_known():
     x, alm, norms, reports = _adam_run(30)
-    frozen = [i for i, (level, _, _) in enumerate(alm.method_state.freezes) if level == 1]
-    assert frozen, alm.method_state.freezes  # the floor's shift was frozen
-    at = alm.method_state.freezes[frozen[0]][1]
+    freezes = alm.method_state.ladder.freezes
+    assert freezes and {k for k, _, _ in freezes} == {1}, freezes  # the floor's shift was frozen (and refined)
+    at = freezes[-1][1]
     assert at <= 20
     tail = norms[at + 2 :]
-    assert max(tail) <= 1.05 * tail[0] + 1e-6, norms  # no growth after the freeze
+    assert max(tail) <= 1.05 * tail[0] + 1e-6, norms  # no growth after the last freeze
     assert float((x.detach() + 0.6).clamp(min=0).max()) <= 1e-3  # the cap holds
     assert reports[-1].levels[1].shift_norm == pytest.approx(0.6 * math.sqrt(8), rel=0.1)
     assert [lv.status for lv in reports[-1].levels] == ["feasible", "infeasible"]
@@ -226,7 +226,12 @@ def test_given_penalties_are_refused_with_the_way_to_the_paper_method():
 
 
 def test_bad_settings_name_what_is_wrong():
-    for kw, what in (({"frozen_penalty": -1.0}, "frozen_penalty"), ({"window": 2}, "window"), ({"rtol": 0}, "rtol")):
+    for kw, what in (
+        ({"exact_penalty": -1.0}, "exact_penalty"),
+        ({"window": 2}, "window"),
+        ({"rtol": 0}, "rtol"),
+        ({"inexact": "ladder"}, "inexact"),
+    ):
         with pytest.raises((ValueError, TypeError), match=what):
             ShiftAware(**kw)
 
@@ -250,7 +255,7 @@ def test_a_mid_run_checkpoint_resumes_exactly_only_under_its_own_method():
     assert torch.equal(x.detach(), y.detach())
     for n in ("cap", "floor"):
         assert torch.equal(alm.multipliers(n), other.multipliers(n))
-    fields = lambda st: (st.freezes, st.phase, st.elastic, st.exact, st.stages.stage)  # noqa: E731
+    fields = lambda st: (st.ladder, st.freezes, st.exact, st.stages.stage)  # noqa: E731
     assert fields(other.method_state) == fields(alm.method_state)
 
 
@@ -278,10 +283,10 @@ def test_an_update_without_gradients_is_said_in_the_default_s_own_words():
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_a_late_switch_to_exact_solves_restarts_the_stages_from_the_top_level():
-    """Case 7, the first 8 inner solves reported non-stationary (a gradient left at 1: the inexact regime freezes
-    the levels with its 4% margin), then exact: the switch is said, the stages start again from the top level, and
-    the run ends within 1e-6 of the answer. Before, the levels the inexact rules had frozen were kept: the answer
-    stayed off by the margin's share (the red team's three-level case under float64 Adam: 0.036 off for good)."""
+    """Case 7, the first 8 inner solves reported non-stationary (a gradient left at 1: the inexact regime's
+    penalties and multipliers), then exact: the switch is said, the stages start from the top level, and the run ends
+    within 1e-6 of the answer. Before, the levels the inexact rules had frozen were kept: the answer stayed off by the
+    margin's share (the red team's three-level case under float64 Adam: 0.036 off for good)."""
     from problems import newton_solve
 
     case = CASE["7"]
@@ -289,17 +294,17 @@ def test_a_late_switch_to_exact_solves_restarts_the_stages_from_the_top_level():
     blocks = [ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
               for k, b in enumerate(case.blocks)]  # fmt: skip
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.0), blocks)
-    frozen_inexactly = None
+    inexact_at_7 = None
     for i in range(40):
         newton_solve(alm, case, x)
         if i < 8:
             x.grad = torch.ones_like(x)  # as an inexact solver leaves it
-        said = pytest.warns(RuntimeWarning, match="started again from the top level")
+        said = pytest.warns(RuntimeWarning, match="started from the top level")
         with said if i == 8 else contextlib.nullcontext():
             alm.update_multipliers(residuals(case, x.detach()))
         if i == 7:
-            frozen_inexactly = alm.method_state.stages.stage
-    assert frozen_inexactly >= 1 and alm.method_state.exact  # level 0 frozen by the inexact rules, then the switch
+            inexact_at_7 = not alm.method_state.exact
+    assert inexact_at_7 and alm.method_state.exact  # the inexact regime for 8 updates, then the switch
     assert [k for k, _, why in alm.method_state.freezes if why == "exact"] == [0, 1]
     assert float((x.detach() - torch.tensor(case.answer, dtype=F64)).norm()) <= 1e-6
 
@@ -313,4 +318,4 @@ def test_repr_shows_the_method_with_its_penalties_in_force():
     text = repr(alm)
     assert "method=ShiftAware(" in text and "Polynomial" not in text and "Harmonic" not in text
     assert f"a(level=0, Nonpositive(), penalty={alm.penalty('a'):g})" in text
-    assert alm.penalty("a") == 150.0  # frozen_penalty times u = 1 at the default tol
+    assert alm.penalty("a") == 30.0 and alm.penalty("b") == 3.0  # the ladder 30, 3 times u = 1 at the default tol

@@ -1,0 +1,41 @@
+"""The stationarity certificate's pure math against hand-computed values (lexalm.methods.certificate)."""
+
+import math
+
+import torch
+
+from lexalm.methods.certificate import LARGE, flat_grad, nnls_residual, ratio
+
+
+def test_nnls_residual_projects_onto_the_cone_of_the_columns_not_their_span():
+    g = torch.tensor([3.0, 4.0])
+    assert math.isclose(nnls_residual(g, [torch.tensor([-1.0, 0.0])]), 4.0)  # alpha = 3 cancels x
+    assert math.isclose(nnls_residual(g, [torch.tensor([1.0, 0.0])]), 5.0)  # the wrong sign: alpha = 0
+    assert math.isclose(nnls_residual(g, [torch.tensor([-1.0, 0.0]), torch.tensor([0.0, -2.0])]), 0.0, abs_tol=1e-12)
+    assert math.isclose(nnls_residual(g, []), 5.0)
+
+
+def test_nnls_residual_matches_a_brute_force_over_the_active_sets():
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        A, g = torch.randn(6, 3, generator=gen, dtype=torch.float64), torch.randn(6, generator=gen, dtype=torch.float64)
+        best = float(g.norm())
+        for mask in range(1, 8):  # every active set: the unconstrained least squares on it, kept if alpha >= 0
+            cols = [j for j in range(3) if mask >> j & 1]
+            alpha = torch.linalg.lstsq(A[:, cols], -g).solution
+            if (alpha >= -1e-12).all():
+                best = min(best, float((g + A[:, cols] @ alpha).norm()))
+        assert math.isclose(nnls_residual(g, list(A.T), sweeps=2000), best, rel_tol=1e-6, abs_tol=1e-9)
+
+
+def test_ratio_is_large_without_displacement_and_scale_free():
+    assert ratio(torch.ones(3), 0.0, []) == LARGE
+    assert math.isclose(ratio(torch.tensor([3.0, 4.0]), 25.0, []), 1.0)
+    assert math.isclose(ratio(torch.tensor([30.0, 40.0]), 2500.0, []), 1.0)
+
+
+def test_flat_grad_fills_unused_parameters_with_zeros_and_keeps_the_graph():
+    a, b = torch.tensor([1.0, 2.0], requires_grad=True), torch.tensor(3.0, requires_grad=True)
+    y = (a * a).sum()
+    assert flat_grad(y, [a, b]).tolist() == [2.0, 4.0, 0.0]
+    assert flat_grad(y, [a]).tolist() == [2.0, 4.0]  # the graph is still there

@@ -1,0 +1,143 @@
+"""The default's inexact regime (lexalm.methods.ladder) the way users run it, against hand-computed and closed-form
+answers: each level weighted for itself (penalties by hand), the iterates the same under any reduction, the
+certificate's ratio on an infeasible and on a pushed feasible level, and a cap over a floor under Adam with rows by
+index whose answer is known in closed form."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from lexalm import ConstraintBlock, HierarchicalALM, Ladder, ShiftAware, cones
+
+
+def _blocks(reduction: str, rows: int = 8, dtype: torch.dtype = torch.float32) -> list[ConstraintBlock]:
+    kw = {"reduction": reduction, "dtype": dtype}
+    return [ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(rows,), **kw),
+            ConstraintBlock("floor", cones.Nonnegative(), priority=1, shape=(1,), **kw)]  # fmt: skip
+
+
+def test_a_level_s_penalty_does_not_depend_on_the_rows_of_the_levels_above():
+    """A row of level k weighs 30 * 10^-k / N_k in the sum form: a one-row level gets 3 under a cap of 8 rows or of
+    2000 (the old default gave it 15 * 8 / 2000 under the larger: each of its rows weighed like one above)."""
+    for rows in (8, 2000):
+        x = torch.zeros(rows, requires_grad=True)
+        alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks("mean", rows))
+        assert alm.penalty("floor") == pytest.approx(3.0) and alm.penalty("cap") == pytest.approx(30.0)
+
+
+@pytest.mark.parametrize("reduction, cap, floor", [("mean", 30.0, 3.0), ("sum", 30.0 / 8, 3.0),
+                                                   ("uniform", 30.0, 3.0 * 8)])  # fmt: skip
+def test_a_block_s_penalty_makes_up_for_its_reduction(reduction, cap, floor):
+    """Under "sum" a row weighs its penalty (so 30 / 8 for the cap's 8 rows); under "uniform" the penalty over the
+    ALM's most rows (8), so the one-row floor needs 3 * 8."""
+    x = torch.zeros(8, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks(reduction))
+    assert (alm.penalty("cap"), alm.penalty("floor")) == (pytest.approx(cap), pytest.approx(floor))
+
+
+def _capfloor(reduction: str, outer: int = 12, steps: int = 100, dtype: torch.dtype = torch.float64):
+    """x in R^8 under Adam: x <= 0 (priority 0) over sum(x) >= 4 (priority 1), objective ||x - 1||^2 / 16: the answer
+    x = 0, the floor's least violation 4."""
+    torch.manual_seed(0)
+    x = (torch.randn(8, dtype=dtype) * 0.1).requires_grad_(True)
+    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks(reduction, dtype=dtype))
+    for _ in range(outer):
+        for _ in range(steps):
+            alm.zero_grad()
+            alm.lagrangian((x - 1).square().sum() / 16, {"cap": x, "floor": (x.sum() - 4).reshape(1)}).backward()
+            alm.step()
+        alm.update_multipliers({"cap": x.detach(), "floor": (x.detach().sum() - 4).reshape(1)})
+    return x.detach(), alm
+
+
+def test_the_iterates_do_not_depend_on_the_blocks_reductions():
+    """The same problem with every block averaged, summed or uniform: the same iterates (float64, to round-off)."""
+    x_mean, _ = _capfloor("mean")
+    for reduction in ("sum", "uniform"):
+        x, _ = _capfloor(reduction)
+        assert float((x - x_mean).abs().max()) <= 1e-9, reduction
+
+
+def test_a_floor_over_a_cap_is_certified_held_and_shifted_away():
+    """Float32 Adam, 30 x 100: the floor's violation is stationary given the cap (kappa small), the cap's is not (it
+    is only pushed): the floor is certified, held and shifted, certified again where its enlarged set still misses (a
+    hold cut short reads the shift low), and ends within 10% of its least violation 4; the cap is never read
+    infeasible and ends within 0.03 (4 = 8 x 0.5: what the floor asked of each row at
+    first)."""
+    statuses = []
+    x, alm = _capfloor("mean", outer=30, dtype=torch.float32)
+    for k in range(1, 31):
+        _, run = _capfloor("mean", outer=k, dtype=torch.float32) if k in (5, 10, 20) else (None, None)
+        if run is not None:
+            statuses.append(run.report().levels[0].status)
+    assert "infeasible" not in statuses
+    freezes = [(k, why) for k, _, why in alm.method_state.ladder.freezes]
+    assert freezes and set(freezes) == {(1, "certified")}
+    assert float(x.max()) <= 0.03
+    report = alm.report()
+    assert report.levels[0].status != "infeasible" and report.levels[1].status == "infeasible"
+    assert report.levels[1].shift_norm == pytest.approx(4.0, rel=0.1)
+
+
+def test_the_certificate_reads_a_pushed_feasible_level_as_not_stationary():
+    """At a point where the floor pushes the cap (x > 0): the cap's ratio is of order 1 (nothing above it balances
+    its violation), the floor's near 0 (the cap's rows balance it), over the probes of four Lagrangians."""
+    ladder = Ladder()
+    x = torch.full((8,), 0.3, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks("mean"), method=ladder)
+    with torch.no_grad():
+        alm.update_multipliers({"cap": x.detach(), "floor": (x.detach().sum() - 4).reshape(1)})  # (multipliers)
+    for _ in range(4):
+        alm.lagrangian((x - 1).square().sum() / 16, {"cap": x, "floor": (x.sum() - 4).reshape(1)})
+    cap, floor = alm._probe.kappas.tolist()  # (the shell keeps what the method measured: no public reader)
+    assert cap >= 0.5 and floor <= 0.05
+
+
+def test_no_probe_is_taken_without_gradients():
+    x = torch.zeros(8, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks("mean"))
+    with torch.no_grad():
+        alm.lagrangian(x.sum(), {"cap": x, "floor": (x.sum() - 4).reshape(1)})
+    assert alm._probe is None
+    alm.lagrangian(x.sum(), {"cap": x, "floor": (x.sum() - 4).reshape(1)})
+    assert alm._probe is not None and alm._probe.calls == 1
+
+
+def test_bad_ladder_settings_name_what_is_wrong():
+    for kw, what in (({"ratio": 0.5}, "ratio"), ({"hold": 5, "hold_max": 3}, "hold_max"), ({"ema": 1.5}, "ema"),
+                     ({"eta": -1.0}, "eta")):  # fmt: skip
+        with pytest.raises((ValueError, TypeError), match=what):
+            Ladder(**kw)
+    with pytest.raises(TypeError, match=r"inexact must be a lexalm\.Ladder"):
+        ShiftAware(inexact=0.1)  # type: ignore[arg-type]
+
+
+def test_indexed_updates_under_adam_reach_the_closed_form_answer():
+    """x in R^32, objective mean (x - y)^2 / 2, x <= 0 (priority 0) over x_r >= b_r on 8 rows (priority 1, b > 0):
+    x* = min(y, 0) off the floor's rows and 0 on them, the floor's least violation ||b||. Every outer update is
+    given 16 random rows of each block by index: the floor is certified with no wrong status, its violation within
+    10% of ||b||, the cap within 0.05 (the indexed budget: a row's multiplier moves at half the updates)."""
+    g = torch.Generator().manual_seed(1)
+    y, b = torch.randn(32, generator=g), torch.rand(8, generator=g) + 0.5
+    on = torch.arange(8) * 4
+    x = torch.zeros(32, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.02), [
+        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(32,)),
+        ConstraintBlock("floor", cones.Nonnegative(), priority=1, shape=(8,))])  # fmt: skip
+    wrong = []
+    for _ in range(30):
+        for _ in range(100):
+            alm.zero_grad()
+            alm.lagrangian(0.5 * (x - y).square().mean(), {"cap": x, "floor": x[on] - b}).backward()
+            alm.step()
+        idx, fidx = torch.randperm(32, generator=g)[:16].sort().values, torch.randperm(8, generator=g)[:4].sort().values
+        alm.update_multipliers({"cap": (x.detach()[idx], idx), "floor": ((x.detach()[on] - b)[fidx], fidx)})
+        wrong.append(alm.report().levels[0].status == "infeasible")
+    assert not any(wrong)
+    assert float(x.detach().max()) <= 0.05
+    assert float((b - x.detach()[on]).clamp(min=0).norm()) == pytest.approx(float(b.norm()), rel=0.1)
+    assert [lv.status for lv in alm.report().levels][1] == "infeasible"
+    assert math.isfinite(alm.report().levels[1].shift_limit)
