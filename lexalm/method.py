@@ -7,6 +7,8 @@ state (``S``, a frozen record, ``None`` for a method without one) is replaced wh
 the ALM when a plan is applied (:mod:`lexalm.plan`). The verbs, in the order of events:
 
 - :meth:`~Method.term` and :meth:`~Method.objective_term`: its parts of the Lagrangian;
+- :meth:`~Method.probe` (a method with ``probes``): what it measures of the Lagrangian's rows while they have their
+  graph, kept by the ALM for the next update;
 - :meth:`~Method.evaluate`: a chunk's new multipliers and report figures, pure;
 - :meth:`~Method.advance`: once an update's chunks are all in, its new state and the table
   writes it wants beyond the multipliers' (read from a preview of the tables as the update
