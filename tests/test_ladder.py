@@ -21,7 +21,7 @@ def _blocks(reduction: str, rows: int = 8, dtype: torch.dtype = torch.float32) -
 
 def test_a_level_s_penalty_does_not_depend_on_the_rows_of_the_levels_above():
     """A row of level k weighs 30 * 10^-k / N_k in the sum form: a one-row level gets 3 under a cap of 8 rows or of
-    2000 (the old default gave it 15 * 8 / 2000 under the larger: each of its rows weighed like one above)."""
+    2000 (the old default gave it 15 / 2000 under the larger: each of its rows weighed like one row above)."""
     for rows in (8, 2000):
         x = torch.zeros(rows, requires_grad=True)
         alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks("mean", rows))
