@@ -181,6 +181,7 @@ def nnls_residual(
 
     Example:
         >>> import torch
+        >>> from lexalm.methods.certificate import nnls_residual
         >>> round(nnls_residual(torch.tensor([1.0, 1.0]), [torch.tensor([-1.0, 0.0])]), 6)  # (1,1) - 1 (1,0)
         1.0
         >>> round(nnls_residual(torch.tensor([1.0, 1.0]), [torch.tensor([1.0, 0.0])]), 6)  # a column of the wrong sign
