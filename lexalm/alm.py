@@ -229,7 +229,7 @@ class HierarchicalALM(Shell):
                 rows = rows.with_values(self._sync.mean(rows.values))
             used[name] = rows
             total = total + problem.scaled(name, rows, method.term(view, state, name, rows), self._settled.reference)
-        self._probed(used)
+        self._probed(view, used)
         return total
 
     def _before_terms(self, parsed: Mapping[str, Rows]) -> None:

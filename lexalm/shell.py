@@ -132,14 +132,14 @@ class Shell(WrappedOptimizer):
         return loss
 
     # ------------------------------------------------------------------ reading
-    def _probed(self, parsed: Mapping[str, Rows]) -> None:
+    def _probed(self, view: View, parsed: Mapping[str, Rows]) -> None:
         """The method's probe of a Lagrangian's rows (:meth:`~lexalm.method.Method.probe`): eager (not compiled, not
-        inside a ``torch.func`` transform) and with gradients on; kept, as the step's gradient is, for the next
-        update."""
+        inside a ``torch.func`` transform) and with gradients on, through the Lagrangian's own ``view``; kept, as the
+        step's gradient is, for the next update."""
         if not self._method.probes or not torch.is_grad_enabled():
             return
         if not torch.compiler.is_compiling() and not torch._C._are_functorch_transforms_active():
-            self._probe = self._method.probe(self._view(), self._state, parsed, self._probe, self._sync)
+            self._probe = self._method.probe(view, self._state, parsed, self._probe, self._sync)
 
     def _view(self) -> View:
         """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""
