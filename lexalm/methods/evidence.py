@@ -14,10 +14,12 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ..cones import row_norms
 from ..method import View
 from ..stopping import grad_sq_norm
+from ..tables import TablesView
 
-__all__ = ["Calm", "Notes", "calm_window", "gradient_norm", "largest", "row_max_abs"]
+__all__ = ["Calm", "Notes", "calm_window", "gradient_norm", "largest", "largest_shift", "row_max_abs"]
 
 
 class Notes:
@@ -48,6 +50,12 @@ def largest(gaps: Iterable[Tensor]) -> float:
     """The largest entry of any of ``gaps`` (0 for none)."""
     tops = [g.amax() for g in gaps if g.numel()]
     return float(torch.stack(tops).amax()) if tops else 0.0
+
+
+def largest_shift(tables: TablesView, level: Sequence[str]) -> float:
+    """The largest row norm of a level's frozen shifts (0 for none)."""
+    shifts = [tables.values("shifts", n) for n in level]
+    return max((float(row_norms(s).max()) for s in shifts if s is not None and s.numel()), default=0.0)
 
 
 class Calm(NamedTuple):

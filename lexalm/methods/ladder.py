@@ -63,6 +63,7 @@ from ..status import Decision, Limit, Status, decide
 from ..tables import TablesView, Write
 from ..weights import row_weight, table_rows
 from .certificate import BUDGET, COLUMNS, Probe, Pushes, flat_grad, row_columns
+from .evidence import largest_shift
 from .ladder_state import LadderState, LevelState
 
 if TYPE_CHECKING:
@@ -371,8 +372,7 @@ class Ladder(Method[LadderState]):
             figures = [outer.figures[n].floats() for n in level]
             violation = max(f.violation_max for f in figures)
             if s.shifted:
-                shifts = [view.tables.values("shifts", n) for n in level]
-                top = max((float(row_norms(t).max()) for t in shifts if t is not None and t.numel()), default=0.0)
+                top = largest_shift(view.tables, level)
                 shift = Limit(top, s.spread + found.top)  # (and what its enlarged set still misses now)
                 status: Status = "infeasible" if shift.lower > tol else "feasible" if shift.upper <= tol else (
                     "not settled")  # fmt: skip

@@ -71,7 +71,6 @@ from .. import functional as F
 from .._checks import bounded_int, finite_real, flag, positive_finite, positive_int
 from ..checkpoint import caps_setting
 from ..chunks import ChunkResult
-from ..cones import row_norms
 from ..method import Advance, Method, View
 from ..multipliers import Checked
 from ..problem import Problem
@@ -80,7 +79,7 @@ from ..residuals import Rows, table_shape
 from ..status import Decision, frozen_decisions
 from ..tables import TablesView, Write
 from . import pin as pins
-from .evidence import Calm, Notes, calm_window, gradient_norm, largest, row_max_abs
+from .evidence import Calm, Notes, calm_window, gradient_norm, largest, largest_shift, row_max_abs
 from .pin import PIN_ROUNDOFF, RISES
 from .stage_state import Capped, Progress, StagedState
 
@@ -380,7 +379,7 @@ class Stages(Method[StagedState]):
         """The status rule of frozen shifts (:func:`lexalm.status.frozen_decisions`), each frozen level read by its
         largest frozen row shift."""
         levels = view.problem.levels
-        frozen = [_largest_row(view.tables, level) for level in levels[: state.stage]]
+        frozen = [largest_shift(view.tables, level) for level in levels[: state.stage]]
         return frozen_decisions(view.outer, levels, state.stage, frozen, state.calm, state.capped,
                                 view.feasibility_tol)  # fmt: skip
 
@@ -426,12 +425,6 @@ def _checked_caps(caps: object) -> int | Sequence[int | None] | None:
             except (TypeError, ValueError):
                 raise ValueError(bad) from None
     return caps  # type: ignore[return-value]
-
-
-def _largest_row(tables: TablesView, level: Sequence[str]) -> float:
-    """The largest row norm of a frozen level's shifts (0 for none)."""
-    shifts = [tables.values("shifts", n) for n in level]
-    return max((float(row_norms(s).max()) for s in shifts if s is not None and s.numel()), default=0.0)
 
 
 def stage_phase(stage: int, levels: int) -> str:
