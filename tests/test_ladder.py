@@ -96,6 +96,17 @@ def test_the_certificate_reads_a_pushed_feasible_level_as_not_stationary():
     assert cap >= 0.5 and floor <= 0.05
 
 
+def test_a_bit_identical_window_is_a_stalled_solver_not_a_calm_one():
+    """With a window of 2, a level whose estimate's norm repeats exactly (float32 LBFGS repeating its iterate) is not
+    certified however stationary it reads; one that moves a little is."""
+    from lexalm.methods.ladder_state import LevelState
+
+    ladder = Ladder(window=2)
+    stalled = LevelState(norms=(0.5, 0.5), kappas=(0.0, 0.0))
+    assert not ladder._certified(stalled, 1e-3, 0.0)  # (the rule is private: no public reader of a level's window)
+    assert ladder._certified(LevelState(norms=(0.5, 0.501), kappas=(0.0, 0.0)), 1e-3, 0.0)
+
+
 def test_no_probe_is_taken_without_gradients():
     x = torch.zeros(8, requires_grad=True)
     alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks("mean"))

@@ -15,10 +15,12 @@ update's numbers, decides too late or wrongly. Here every level is an ALM constr
 - **Infeasibility certified by two tests**: its violation *stationary given the levels above* on the last
   ``probes`` updates (:math:`\kappa\le` ``eta``, :mod:`lexalm.methods.certificate`: a feasible level that is only
   pushed by a level below reads :math:`\kappa` of order 1), and its estimates' norm above ``floor`` tol and calm over
-  ``window`` updates (within :math:`\max(\text{rtol}\cdot\text{mean}, \text{tol})`; never bit-identical: a stalled
-  solver is no evidence). The ratio is measured in the first :data:`PROBES` Lagrangians after each update, where the
-  residuals have their graph (a few backward passes each; none under ``torch.compile``, ``torch.func``, ``no_grad``
-  or ``torch.distributed``: there no level is certified).
+  ``window`` updates (within :math:`\max(\text{rtol}\cdot\text{mean}, \text{tol})`; with ``window`` of 2 or more,
+  never bit-identical: a stalled solver is no evidence. At the default window of 1 the stationarity test carries
+  that: a solver stopped short of a stationary point reads :math:`\kappa` of order 1). The ratio is measured in
+  the first :data:`PROBES` Lagrangians after each update, where the residuals have their graph (a few backward passes
+  each; none under ``torch.compile``, ``torch.func`` or ``no_grad``; under ``torch.distributed`` of every rank's rows
+  together).
 - **Held, then shifted.** A certified level's multipliers are held (the levels above, at the top rung's penalty,
   catch up the lag its growing push gave them) for at least ``hold`` updates and until every level above is quiet
   (its estimates within ``quiet`` tol, all rows seen), at most ``hold_max``; then its set becomes
@@ -116,8 +118,10 @@ class Ladder(Method[LadderState]):
     Args:
         penalty, ratio: The ladder :math:`\rho_k = \text{penalty}\cdot\text{ratio}^{-k}` (in units of :math:`u`) of a
             level's mean over its own rows. 30 is a measured compromise: 100 held the levels above a little more
-            often in ``benchmarks/practical.py`` (8 against 7 of 36 runs), and took the toy car's steering away
-            (off road in 27% of its 13 s rollouts against 0%, seed 0).
+            often in ``benchmarks/practical.py`` (8 against 7 of 36 runs, ``--loops adam sgd-lo lbfgs32 adam+idx
+            --seeds 0``), and took the toy car's steering away (off road in 27% of its 13 s rollouts against 0%,
+            ``python -m examples.toy_car --seed 0 --methods lexalm`` and its ``lanes``); both measured with this
+            default set to 100 here, as neither command takes the default's settings.
         window, rtol, floor: The calm window: ``window`` norms within ``max(rtol * mean, tol)``, the mean above
             ``floor * tol``.
         eta, probes: The stationarity test: :math:`\kappa\le` ``eta`` at the last ``probes`` probes.
