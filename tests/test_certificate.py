@@ -39,3 +39,26 @@ def test_flat_grad_fills_unused_parameters_with_zeros_and_keeps_the_graph():
     y = (a * a).sum()
     assert flat_grad(y, [a, b]).tolist() == [2.0, 4.0, 0.0]
     assert flat_grad(y, [a]).tolist() == [2.0, 4.0]  # the graph is still there
+
+
+def test_a_row_probed_twice_keeps_its_newest_push_once():
+    """Full-batch Lagrangians give the same rows at every probe: the kept pushes must not be copies of one row."""
+    from lexalm.methods.certificate import Probe, Pushes
+
+    def pushes(value: float) -> Pushes:
+        return Pushes(torch.tensor([[value], [0.0]]), torch.tensor([0]), torch.tensor([False]), torch.tensor([1.0]),
+                      torch.tensor([7]))  # fmt: skip
+
+    probe = Probe().add({}, [pushes(1.0)], 2, 8).add({}, [pushes(2.0)], 2, 8)
+    assert probe.columns.tolist() == [[2.0], [0.0]] and probe.keys.tolist() == [7]
+
+
+def test_hutchinson_signs_have_no_pattern_between_neighbouring_rows():
+    """Each row's sign is a hash of its number: about half of neighbouring rows differ (an alternating pattern, all
+    of them, cancels smooth neighbouring rows' pushes and hides a stationary level)."""
+    from lexalm.methods.ladder import _mixed  # (private: the signs have no public reader)
+
+    for seed in (0, 5, 123):
+        bits = _mixed(torch.arange(4000), seed) & 1
+        assert 0.45 <= float(bits.float().mean()) <= 0.55
+        assert 0.45 <= float((bits[1:] != bits[:-1]).float().mean()) <= 0.55
