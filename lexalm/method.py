@@ -8,7 +8,7 @@ the ALM when a plan is applied (:mod:`lexalm.plan`). The verbs, in the order of 
 
 - :meth:`~Method.term` and :meth:`~Method.objective_term`: its parts of the Lagrangian;
 - :meth:`~Method.probe` (a method with ``probes``): what it measures of the Lagrangian's rows while they have their
-  graph, kept by the ALM for the next update;
+  graph, kept by the ALM for the next update, and :meth:`~Method.conclude` what it concludes there;
 - :meth:`~Method.evaluate`: a chunk's new multipliers and report figures, pure;
 - :meth:`~Method.advance`: once an update's chunks are all in, its new state and the table
   writes it wants beyond the multipliers' (read from a preview of the tables as the update
@@ -70,7 +70,8 @@ class View:
         device: Where the tables live.
         parameters: The base optimizer's parameters, in order (read them, never write them).
         probe: At an update's :meth:`Method.advance`: what the method's :meth:`Method.probe` measured in the
-            Lagrangian since the last update (``None``: nothing); elsewhere ``None``.
+            Lagrangian since the last update, as :meth:`Method.conclude` left it (``None``: nothing); elsewhere
+            ``None``.
     """
 
     problem: Problem
@@ -164,6 +165,12 @@ class Method(ABC, Generic[S]):
         ``torch.distributed`` every rank calls it alike, and ``sync`` has the collectives: what it returns must be the
         same on every rank. Default: nothing."""
         return before
+
+    def conclude(self, view: View, state: S, probe: Any, sync: Sync | None = None) -> Any:
+        """What a probe concludes at an update, before :meth:`advance` reads it as ``view.probe`` (one still
+        measuring when the inner loop ended completed with what it has; under ``torch.distributed`` every rank calls
+        it alike). Default: the probe as it is."""
+        return probe
 
     def settings(self) -> Mapping[str, Any] | None:
         """What a state dict records of its settings, compared on a load (its state is only meaningful under them;

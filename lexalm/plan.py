@@ -190,7 +190,8 @@ def update(now: Now, chunks: Chunks) -> Plan:
     rates = level_rates(problem.levels, problem.blocks, view.penalties.values, rows)
     outer = view.outer.advanced(stats, problem.levels, rates, view.feasibility_tol)
     writes = _multiplier_writes(results, chunks.shapes, shared)
-    after = replace(view, tables=tables.preview(writes), outer=outer, settled=view.settled or settled, probe=now.probe)
+    probe = method.conclude(view, now.state, now.probe, now.sync)
+    after = replace(view, tables=tables.preview(writes), outer=outer, settled=view.settled or settled, probe=probe)
     advance = method.advance(after, now.state, results, now.gradient)
     penalties = now.in_force(advance.state, outer.iteration, settled)
     warn(settled)  # before the writes: an error changes nothing

@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from lexalm.methods.certificate import LARGE, flat_grad, nnls_residual, ratio
@@ -62,3 +63,57 @@ def test_hutchinson_signs_have_no_pattern_between_neighbouring_rows():
         bits = _mixed(torch.arange(4000), seed) & 1
         assert 0.45 <= float(bits.float().mean()) <= 0.55
         assert 0.45 <= float((bits[1:] != bits[:-1]).float().mean()) <= 0.55
+
+
+def _population(gen: torch.Generator, rows: int = 12, dims: int = 5) -> torch.Tensor:
+    return torch.randn(rows, dims, generator=gen, dtype=torch.float64) + 0.5  # rows' pulls v_r, not centred
+
+
+def _sample(v: torch.Tensor, idx: torch.Tensor, gen: torch.Generator):
+    """A Lagrangian given rows ``idx`` of ``v``: its mean pull and Hutchinson vector (random signs)."""
+    from lexalm.methods.certificate import Sample
+
+    m, signs = idx.numel(), torch.randint(0, 2, (idx.numel(),), generator=gen).double() * 2 - 1
+    return Sample(v[idx].mean(0), (signs[:, None] * v[idx]).sum(0) / m, m, m / v.shape[0])
+
+
+def test_the_sampling_variance_of_a_minibatch_pull_matches_its_closed_form():
+    """Uniform samples of m of N rows without replacement: the mean of T calls' pulls has variance
+    (1 - m/N) / (m T) * S^2, S^2 = sum_r ||v_r - mean||^2 / (N - 1) (the finite-population formula); outside a
+    column a, the same of the rows' components orthogonal to it. Each estimate averaged over 4000 draws is within 3%;
+    the one used, their smaller, is below the truth (the safe side: less taken away) and not by much."""
+    from lexalm.methods.certificate import sampling_variance
+
+    gen = torch.Generator().manual_seed(0)
+    v = _population(gen)
+    N, m, T = v.shape[0], 4, 4
+    a = torch.tensor([[1.0], [2.0], [0.0], [0.0], [-1.0]], dtype=torch.float64)
+    q = torch.eye(5, dtype=torch.float64) - a @ a.T / float(a.square().sum())
+    for active, proj in ((a[:, :0], torch.eye(5, dtype=torch.float64)), (a, q)):
+        w = v @ proj
+        truth = (1 - m / N) / (m * T) * float((w - w.mean(0)).square().sum()) / (N - 1)
+        draws = [sampling_variance([_sample(v, torch.randperm(N, generator=gen)[:m], gen) for _ in range(T)],
+                                   active, T) for _ in range(4000)]  # fmt: skip
+        rows, spread, least = (sum(getattr(d, k) for d in draws) / len(draws) for k in ("rows", "spread", "least"))
+        assert rows == pytest.approx(truth, rel=0.03) and spread == pytest.approx(truth, rel=0.03)
+        assert 0.6 * truth <= least <= truth
+
+
+def test_no_sampling_variance_where_the_same_rows_come_every_call_or_all_of_them():
+    """The same rows at every call: their mean has no sampling variance (the calls' spread is 0, whatever the
+    per-call formula says); all the level's rows: none at all."""
+    from lexalm.methods.certificate import sampling_variance
+
+    gen = torch.Generator().manual_seed(1)
+    v, idx = _population(gen), torch.tensor([0, 3, 5])
+    none = torch.zeros(5, 0, dtype=torch.float64)
+    assert sampling_variance([_sample(v, idx, gen) for _ in range(4)], none, 4).least == 0.0
+    assert sampling_variance([_sample(v, torch.arange(12), gen) for _ in range(4)], none, 4).least == 0.0
+    assert sampling_variance([], none, 4).least == 0.0
+
+
+def test_cone_fit_returns_the_residual_orthogonal_to_its_active_columns():
+    from lexalm.methods.certificate import cone_fit
+
+    residual, active = cone_fit(torch.tensor([3.0, 4.0]), [torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 1.0])])
+    assert residual.tolist() == pytest.approx([0.0, 4.0]) and active.tolist() == [[-1.0], [0.0]]

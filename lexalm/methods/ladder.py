@@ -20,7 +20,9 @@ update's numbers, decides too late or wrongly. Here every level is an ALM constr
   that: a solver stopped short of a stationary point reads :math:`\kappa` of order 1). The ratio is measured in
   the first :data:`PROBES` Lagrangians after each update, where the residuals have their graph (a few backward passes
   each; none under ``torch.compile``, ``torch.func`` or ``no_grad``; under ``torch.distributed`` of every rank's rows
-  together).
+  together); a level given only some of its rows (a minibatch by index) has its pull's sampling variance taken away
+  (:func:`~lexalm.methods.certificate.sampling_variance`), and its pull read in :data:`MORE` where the levels above
+  are given all their rows (whose pushes are then the same rows at every call).
 - **Held, then shifted.** A certified level's multipliers are held (the levels above, at the top rung's penalty,
   catch up the lag its growing push gave them) for at least ``hold`` updates and until every level above is quiet
   (its estimates within ``quiet`` tol, all rows seen), at most ``hold_max``; then its set becomes
@@ -64,16 +66,17 @@ from ..residuals import Rows
 from ..status import Decision, Limit, Status, decide
 from ..tables import TablesView, Write
 from ..weights import row_weight, table_rows
-from .certificate import BUDGET, COLUMNS, Probe, Pushes, flat_grad, row_columns
+from .certificate import BUDGET, COLUMNS, Probe, Pushes, Sample, flat_grad, row_columns
 from .evidence import largest_shift
 from .ladder_state import LadderState, LevelState
 
 if TYPE_CHECKING:
     from ..distributed import Sync
 
-__all__ = ["PROBES", "Evidence", "Ladder", "LadderState", "unit"]
+__all__ = ["MORE", "PROBES", "Evidence", "Ladder", "LadderState", "unit"]
 
-PROBES = 4  # the Lagrangians of an inner loop whose rows a probe reads (minibatches: more rows' pushes seen)
+PROBES = 4  # the Lagrangians of an inner loop whose rows' pulls and pushes a probe reads (minibatches: more pushes)
+MORE = 16  # the Lagrangians whose pulls it reads of a level given in part under levels given whole (less variance)
 
 
 def unit(view: View) -> float:
@@ -173,7 +176,7 @@ class Ladder(Method[LadderState]):
         :math:`\\rho_0` (feasible constraints catching up the lag its push gave them: never above the top level's
         weight, so the weights never invert)."""
         problem, u = view.problem, unit(view)
-        rows = {n: self._rows(view, n) for n in problem.blocks}
+        rows = {n: _rows(view, n) for n in problem.blocks}
         reference = max(1, *rows.values())
         held = next((k for k, s in enumerate(state.levels) if s.phase == "hold"), -1)
         out = {}
@@ -212,27 +215,46 @@ class Ladder(Method[LadderState]):
     ) -> Probe | None:
         """The pulls of the open levels and the pushes of the rows above them at one Lagrangian's rows, added to
         ``before`` (the first :data:`PROBES` Lagrangians of an inner loop, so that a minibatch's rows are not the only
-        pushes seen); complete with each open level's :math:`\\kappa` at the last (every rank's, under ``sync``).
-        ``None`` where nothing is open or has a gradient."""
+        pushes seen; up to :data:`MORE` the pulls of the levels given only some of their rows under levels given all
+        of theirs, whose sampling variance falls as the calls grow); complete with each open level's
+        :math:`\\kappa` at the last (every rank's, under ``sync``; or at the update, :meth:`conclude`). ``None``
+        where nothing is open or has a gradient."""
         if before is not None and before.kappas is not None:
             return before
+        calls = before.calls if before is not None else 0
         params = [p for p in view.parameters() if p.requires_grad]
+        part = _in_part(view, rows, sync)
         live = [k for k, level in enumerate(view.problem.levels) if any(_live(rows.get(n)) for n in level)]
-        open_ = [k for k in live if state.level(k).phase == "open"]
-        if not params or not open_:
-            return before
+        open_ = [k for k in live if state.level(k).phase == "open" and (calls < PROBES or (
+                 k in before.samples and not any(part[:k])))]  # type: ignore[union-attr]  # fmt: skip
         size = sum(p.numel() for p in params)
-        limit = max(1, min(COLUMNS, BUDGET // size))
-        pushes = [self._pushes(view, state, rows[n], n, params, limit)
-                  for j in live if j < max(open_) for n in view.problem.levels[j] if _live(rows.get(n))]  # fmt: skip
-        seed = view.outer.iteration * PROBES + (before.calls if before is not None else 0)
-        pulls = {}
+        limit = max(1, min(COLUMNS, BUDGET // max(1, size)))
+        if not params or not open_:  # (past the first calls: nothing more to read)
+            done = before is not None and calls >= PROBES
+            return before.complete(len(view.problem.levels), sync, limit) if done else before  # type: ignore[union-attr]
+        pushes = [self._pushes(view, state, rows[n], n, params, limit) for j in live if j < max(open_)
+                  for n in view.problem.levels[j] if _live(rows.get(n))] if calls < PROBES else []  # fmt: skip
+        seed = view.outer.iteration * MORE + calls
+        pulls, samples = {}, {}
         for k in open_:
             noise = flat_grad(self._pull(view, state, rows, k, seed), params)
+            pull = flat_grad(self._pull(view, state, rows, k, None), params)
+            if part[k]:  # an estimate of the level's pull: its sampling variance is taken away
+                given, whole = _given(view, rows, k)
+                samples[k] = Sample(pull, noise.clone(), given, given / whole)
             noise = noise if sync is None else sync.mean_(noise)  # (the union's: each row's sign its own)
-            pulls[k] = (flat_grad(self._pull(view, state, rows, k, None), params), float(noise.square().sum()))
-        probe = (before or Probe()).add(pulls, pushes, size, limit)
-        return probe.complete(len(view.problem.levels), sync, limit) if probe.calls >= PROBES else probe
+            pulls[k] = (pull, float(noise.square().sum()))
+        probe = (before or Probe()).add(pulls, pushes, size, limit, samples)
+        more = [k for k in samples if not any(part[:k])]  # (the pushes kept from the first calls: the same rows)
+        done = probe.calls >= MORE or (probe.calls >= PROBES and not more)
+        return probe.complete(len(view.problem.levels), sync, limit) if done else probe
+
+    def conclude(self, view: View, state: LadderState, probe: Probe | None, sync: Sync | None = None) -> Probe | None:
+        """A probe cut short by the update (an inner loop of fewer Lagrangians) completed with what it read."""
+        if probe is None or probe.kappas is not None:
+            return probe
+        limit = max(1, min(COLUMNS, BUDGET // max(1, probe.columns.shape[0])))  # type: ignore[union-attr]
+        return probe.complete(len(view.problem.levels), sync, limit)
 
     def _pushes(
         self, view: View, state: LadderState, rows: Rows, name: str, params: list[Tensor], limit: int
@@ -244,22 +266,17 @@ class Ladder(Method[LadderState]):
         force = F.penalized_displacement(rows.values.detach(), lam, view.penalties.tensors[name],
                                          self._set(view, state, name, rows))  # fmt: skip
         columns, strength, at = row_columns(rows.values, force, params, limit)
-        keys = self._keys(view, name, rows)[at]
+        keys = _keys(view, name, rows)[at]
         m = strength.numel()
         free = isinstance(problem.blocks[name].cone, cones.Zero)
         return Pushes(columns, torch.full((m,), problem.level_of[name]), torch.full((m,), free), strength, keys)
-
-    def _keys(self, view: View, name: str, rows: Rows) -> Tensor:
-        """The rows' numbers among every block's rows (the blocks in order): which row a push or a sign is."""
-        offset = sum(self._rows(view, n) for n in itertools.takewhile(lambda n: n != name, view.problem.blocks))
-        return offset + (torch.arange(rows.count) if rows.index is None else rows.index.cpu())
 
     def _pull(self, view: View, state: LadderState, rows: Mapping[str, Rows], k: int, seed: int | None) -> Tensor:
         r""":math:`\sum_r w_r\langle d_r, c_r\rangle` over level ``k``'s rows (:math:`d` detached, each row's sign
         random where a ``seed`` is given), :math:`w` making it the level's mean over all its rows: its gradient is
         :math:`J^\top d`."""
         problem, total = view.problem, []
-        level_rows = max(1, sum(self._rows(view, n) for n in problem.levels[k]))
+        level_rows = max(1, sum(_rows(view, n) for n in problem.levels[k]))
         for n in problem.levels[k]:
             r = rows.get(n)
             if not _live(r):
@@ -267,7 +284,7 @@ class Ladder(Method[LadderState]):
             c = r.values  # type: ignore[union-attr]
             d = self._set(view, state, n, r).displacement(c.detach())  # type: ignore[arg-type]
             if seed is not None:  # each row's sign a hash of its number and the seed: the same on every rank
-                flip = _mixed(self._keys(view, n, r), seed) & 1  # type: ignore[arg-type]
+                flip = _mixed(_keys(view, n, r), seed) & 1  # type: ignore[arg-type]
                 d = d * (2 * flip - 1).to(d.device, d.dtype).reshape(-1, *[1] * (c.ndim - 1))
             total.append((d * c).sum() * (table_rows(problem.blocks[n], r.shape) / (r.count * level_rows)))  # type: ignore[union-attr]
         return torch.stack(total).sum()
@@ -280,10 +297,6 @@ class Ladder(Method[LadderState]):
             return cone
         shift = view.tables.gather("shifts", name, rows)
         return Enlarged(cone, (row_norms(shift) if shift.ndim else shift.abs()) * (1 + self.margin))
-
-    def _rows(self, view: View, name: str) -> int:
-        shape = view.tables.shape(name)
-        return 0 if shape is None else table_rows(view.problem.blocks[name], shape)
 
     # ------------------------------------------------------------------ advance
     def advance(
@@ -382,7 +395,7 @@ class Ladder(Method[LadderState]):
                     "not settled")  # fmt: skip
                 out.append((status, shift, shift))
                 continue
-            whole = all(outer.figures[n].rows == self._rows(view, n) for n in level)
+            whole = all(outer.figures[n].rows == _rows(view, n) for n in level)
             bound = self.quiet * tol
             feasible = found.quiet(bound) and (violation <= bound or not whole)
             error = bound if feasible else math.inf  # (read within quiet * tol, or no estimate)
@@ -397,6 +410,34 @@ class Ladder(Method[LadderState]):
         phase += f"; levels {frozen} shifted by their frozen least violations" if frozen else ""
         freezes = tuple(Freeze(k, i, why) for k, i, why in state.freezes)
         return MethodInfo(phase, held[0] if held else None, "inexact", freezes, self.name)
+
+
+def _rows(view: View, name: str) -> int:
+    """How many rows a block has (0 before its shape is known)."""
+    shape = view.tables.shape(name)
+    return 0 if shape is None else table_rows(view.problem.blocks[name], shape)
+
+
+def _keys(view: View, name: str, rows: Rows) -> Tensor:
+    """The rows' numbers among every block's rows (the blocks in order): which row a push or a sign is."""
+    offset = sum(_rows(view, n) for n in itertools.takewhile(lambda n: n != name, view.problem.blocks))
+    return offset + (torch.arange(rows.count) if rows.index is None else rows.index.cpu())
+
+
+def _given(view: View, rows: Mapping[str, Rows], k: int) -> tuple[int, int]:
+    """How many of level ``k``'s rows a Lagrangian gave, and how many it has."""
+    names = view.problem.levels[k]
+    return sum(r.count for n in names if _live(r := rows.get(n))), sum(_rows(view, n) for n in names)  # type: ignore[union-attr]
+
+
+def _in_part(view: View, rows: Mapping[str, Rows], sync: Sync | None) -> list[bool]:
+    """Per level, whether a Lagrangian gave only some of its rows (under ``sync``, the ranks' rows together: the same
+    on every rank)."""
+    given = [_given(view, rows, k) for k in range(len(view.problem.levels))]
+    counts = torch.tensor([float(g) for g, _ in given], dtype=torch.float64)
+    if sync is not None:
+        counts = sync.mean_(counts.to(view.device)).cpu() * sync.world
+    return [round(float(c)) < whole for c, (_, whole) in zip(counts, given)]
 
 
 def _live(rows: Rows | None) -> bool:

@@ -170,6 +170,9 @@ class ShiftAware(Method[ShiftState]):
     def probe(self, view: View, state: ShiftState, rows: Mapping[str, Rows], before: Any, sync: Any = None) -> Any:
         return before if state.exact else self.inexact.probe(view, state.ladder, rows, before, sync)
 
+    def conclude(self, view: View, state: ShiftState, probe: Any, sync: Any = None) -> Any:
+        return probe if state.exact else self.inexact.conclude(view, state.ladder, probe, sync)
+
     def info(self, view: View, state: ShiftState) -> MethodInfo:
         """The regime, and in it where the method stands (the inexact regime's held and frozen levels, the exact
         regime's stage), with every freeze of the run."""
