@@ -234,7 +234,7 @@ class Ladder(Method[LadderState]):
             return before.complete(len(view.problem.levels), sync, limit) if done else before  # type: ignore[union-attr]
         pushes = [self._pushes(view, state, rows[n], n, params, limit) for j in live if j < max(open_)
                   for n in view.problem.levels[j] if _live(rows.get(n))] if calls < PROBES else []  # fmt: skip
-        seed = view.outer.iteration * MORE + calls
+        seed = view.outer.iteration * PROBES + calls if calls < PROBES else 2**32 + view.outer.iteration * MORE + calls
         pulls, samples = {}, {}
         for k in open_:
             noise = flat_grad(self._pull(view, state, rows, k, seed), params)
