@@ -184,9 +184,9 @@ def test_a_per_sample_floor_given_by_index_in_the_lagrangian_is_certified(seed, 
     """A minibatch's pull of the floor is an estimate of the level's, and its sampling variance (about 0.45 in kappa
     at 10 of 50 rows) hid the stationarity: the floor was never certified, the multipliers of both levels grew and
     mean(x) ended 4e-2 from 1. With the variance taken away and the pulls of 16 Lagrangians read (the mean, above,
-    is given whole): certified by update 6, mean(x) within 1e-3, the floor's violation within 7% of 0.5 sqrt(50) (4% is the enlarged set's margin).
-    Measured on seeds 0-3 under both optimizers: certified on 6 of 8 (seed 3 not within 30 updates, reading not
-    settled: its x spreads, and the level's ratio stays 0.1-0.2)."""
+    is given whole): certified by update 6, mean(x) within 1e-3, the floor's violation within 7% of 0.5 sqrt(50)
+    (4% is the enlarged set's margin). Measured on seeds 0-3 under both optimizers: certified on 6 of 8 (seed 3 not
+    within 30 updates, reading not settled: its x spreads, and the level's ratio stays 0.1-0.2)."""
     x, _, statuses = _mean_over_floor(seed, 1.5, optimizer)
     assert statuses[-1] == ["feasible", "infeasible"]
     assert all(s[0] != "infeasible" for s in statuses)
