@@ -67,13 +67,16 @@ class TablesView:
     """The tables as they would be after ``writes``, read-only: each touched table is copied and written once,
     when first read."""
 
-    def __init__(self, tables: Tables, writes: Sequence[Write] = ()) -> None:
+    def __init__(self, tables: Tables, writes: Sequence[Write] = (), cache: Mapping | None = None) -> None:
         self._tables, self._writes = tables, tuple(writes)
-        self._cache: dict[tuple[str, str], tuple[tuple[int, ...] | None, Tensor | None]] = {}
+        self._cache: dict[tuple[str, str], tuple[tuple[int, ...] | None, Tensor | None]] = dict(cache or {})
 
     def then(self, writes: Iterable[Write]) -> TablesView:
-        """The view after these writes too."""
-        return TablesView(self._tables, (*self._writes, *writes))
+        """The view after these writes too (the tables it has read and these do not write are not read again)."""
+        writes = tuple(writes)
+        touched = {(w.kind, w.name) for w in writes}
+        kept = {key: v for key, v in self._cache.items() if key not in touched}
+        return TablesView(self._tables, (*self._writes, *writes), kept)
 
     def _table(self, kind: str, name: str) -> tuple[tuple[int, ...] | None, Tensor | None]:
         key = (kind, name)
@@ -87,7 +90,16 @@ class TablesView:
         return self._cache[key]
 
     def shape(self, name: str, kind: str = MULTIPLIERS) -> tuple[int, ...] | None:
-        return self._table(kind, name)[0]
+        """The block's shape as the table of ``kind`` would know it (its values are not read: no copy)."""
+        key = (kind, name)
+        if key in self._cache:
+            return self._cache[key][0]
+        table = self._tables.table(kind, name)
+        shape, allocated = table.shape, table.values is not None
+        for w in self._writes:
+            if (w.kind, w.name) == key and w.op != "rows":
+                shape, allocated = _shape_after(table, shape, allocated, w)
+        return shape
 
     def values(self, kind: str, name: str) -> Tensor | None:
         """The table in its internal layout ``(rows, *row)`` (``None``: not allocated); read it, never write it."""
@@ -106,6 +118,18 @@ class TablesView:
         if values is None:
             raise RuntimeError(f"block {name!r}: its shape is not known yet (no residual given, no shape=)")
         return values.reshape(shape)  # type: ignore[arg-type]
+
+
+def _shape_after(
+    table: MultiplierTable, shape: tuple[int, ...] | None, allocated: bool, w: Write
+) -> tuple[tuple[int, ...] | None, bool]:
+    """``(shape, allocated)`` after an ``allocate`` or a ``load`` write, as :func:`_written` leaves them."""
+    if w.op == "allocate":
+        return (shape, True) if allocated else (w.shape, True)
+    assert w.checked is not None
+    if w.checked.values is not None:
+        return w.checked.shape, True
+    return table.block.shape, table.block.shape is not None
 
 
 def _written(

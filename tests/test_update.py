@@ -109,3 +109,32 @@ def test_a_refused_prepare_load_writes_nothing():
     with pytest.raises(ValueError, match="'r'"):
         alm.prepare_load(saved)
     assert calls == ["pre"] and _state(alm) == (0, [0.0, 0.0, 0.0, 0.0])
+
+
+def test_a_preview_s_shapes_are_its_tables_without_copying_them():
+    """TablesView.shape follows allocate and load writes as the materialized preview does (the truth here: the shape
+    of the values it would write), and reads no values: a shape read copied the 320k-row table of every block it was
+    asked of (twice an update, in the default's evidence)."""
+    from lexalm.multipliers import Checked
+    from lexalm.tables import Tables, Write
+
+    blocks = {"declared": ConstraintBlock("declared", cones.Zero(), shape=(3,)),
+              "free": ConstraintBlock("free", cones.Zero())}  # fmt: skip
+    tables = Tables(blocks, torch.device("cpu"), ("multipliers",))
+    cases = [  # the writes, and the shapes they leave (by hand: declared, free)
+        ((), ((3,), None)),
+        ((Write.allocate("multipliers", "free", (4,)),), ((3,), (4,))),
+        ((Write.allocate("multipliers", "free", (4,)), Write.rows("multipliers", "free", None, torch.ones(4))),
+         ((3,), (4,))),
+        ((Write.allocate("multipliers", "declared", (3,)), Write.allocate("multipliers", "declared", (5,))),
+         ((3,), None)),  # a second allocate keeps the table
+        ((Write.load("multipliers", "free", Checked(None, None)),), ((3,), None)),
+        ((Write.load("multipliers", "declared", Checked(None, None)),), ((3,), None)),
+        ((Write.load("multipliers", "free", Checked((2,), torch.zeros(2))),), ((3,), (2,))),
+    ]  # fmt: skip
+    for writes, expected in cases:
+        for name, want in zip(blocks, expected, strict=True):
+            view = tables.preview(writes)
+            assert view.shape(name) == want, (name, writes)
+            assert view._cache == {}, writes  # nothing materialized
+            assert view._table("multipliers", name)[0] == want, (name, writes)  # as the materialized preview
