@@ -14,6 +14,7 @@ from .report import BlockReport, LevelReport, Report
 from .schedules import ScheduleWarning
 from .staged import StagedALM
 from .update import OuterUpdate
+from .watch import UnstableStepWarning
 
 __version__ = "0.1.0"
 
@@ -32,6 +33,7 @@ __all__ = [
     "ScheduleWarning",
     "ShiftAware",
     "StagedALM",
+    "UnstableStepWarning",
     "__version__",
     "cones",
     "functional",

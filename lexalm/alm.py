@@ -230,6 +230,7 @@ class HierarchicalALM(Shell):
             used[name] = rows
             total = total + problem.scaled(name, rows, method.term(view, state, name, rows), self._settled.reference)
         self._probed(view, used)
+        self._watched(total)
         return total
 
     def _before_terms(self, parsed: Mapping[str, Rows]) -> None:

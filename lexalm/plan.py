@@ -116,13 +116,8 @@ class Now:
 
     def diverged(self) -> str:
         """What a non-finite residual at an update says besides: where the run is, and the likely cause."""
-        penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in self.view.penalties.values.items())
-        rates = sorted({g["lr"] for g in self.optimizer.param_groups if isinstance(g.get("lr"), (int, float))})
-        lr = f" (the base optimizer's lr={', '.join(f'{r:g}' for r in rates)})" if rates else ""
-        return (f"at the update after outer iteration i={self.view.outer.iteration}, with the penalties {penalties} "
-                f"in force: an inner loop that diverged (a step{lr} too long for the penalties: a fixed step "
-                "must stay below 2 / the curvature they give) gives non-finite residuals; try a smaller "
-                "learning rate")  # fmt: skip
+        return (f"at the update after outer iteration i={self.view.outer.iteration}: an inner loop that diverged "
+                f"gives non-finite residuals; {too_long(self.view, self.optimizer)}")  # fmt: skip
 
     def writer(self) -> Writer:
         """Who writes this ALM's state dicts (its class, its method's name, its base optimizer's class, its
@@ -133,6 +128,16 @@ class Now:
         """What a checkpoint at outer iteration ``i`` says of each block (its penalty by ``schedules``)."""
         problem = self.view.problem
         return problem.records(problem.penalties_at(i, schedules), self.tables.shapes())
+
+
+def too_long(view: View, optimizer: Optimizer) -> str:
+    """The likely cause of an unstable inner loop, in words: the base optimizer's step against the penalties in force
+    (an update's non-finite residuals, :mod:`lexalm.watch`'s warning)."""
+    penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in view.penalties.values.items())
+    rates = sorted({g["lr"] for g in optimizer.param_groups if isinstance(g.get("lr"), (int, float))})
+    lr = f" (the base optimizer's lr={', '.join(f'{r:g}' for r in rates)})" if rates else ""
+    return (f"a step{lr} too long for the penalties {penalties} in force (a fixed step must stay below 2 / the "
+            "curvature they give); try a smaller learning rate")  # fmt: skip
 
 
 def start(now: Now, multipliers: Mapping[str, Tensor]) -> Plan:

@@ -10,6 +10,8 @@ update, a load). The verbs a training loop calls are :class:`~lexalm.Hierarchica
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -27,6 +29,7 @@ from .residuals import Residual, Rows
 from .state import OuterState, Penalties
 from .stopping import grad_sq_norm
 from .tables import Tables
+from .watch import BLOCK, UnstableStepWarning, Watch
 from .wrapped import WrappedOptimizer
 
 __all__ = ["Shell"]
@@ -60,6 +63,7 @@ class Shell(WrappedOptimizer):
         self._state = method.initial(problem)
         self._gradient: Tensor | None = None  # the squared gradient norm at the last step, if the method observes it
         self._probe: Any = None  # what the method's probe measured since the last update (Method.probe)
+        self._watch = Watch()  # the inner loop's Lagrangians, for an unstable step (lexalm.watch)
 
     # ------------------------------------------------------------------ the host side (lexalm.update.Host)
     def host_now(self) -> plans.Now:
@@ -107,6 +111,7 @@ class Shell(WrappedOptimizer):
                 self._penalties.set(plan.penalties)
             if plan.inner:
                 self._gradient = self._probe = None
+                self._watch.restart()
             if plan.scale_checked:
                 self._checks_scale = False
         return list(plan.notes)
@@ -129,17 +134,32 @@ class Shell(WrappedOptimizer):
         if self._method.observes_steps:
             params = [p for p in self._parameters() if p.grad is not None]
             self._gradient = grad_sq_norm(params) if params else None
+        unstable = self._watch.stepped()
+        if unstable is not None:
+            self._warn_unstable(*unstable)
         return loss
+
+    def _warn_unstable(self, steps: int, low: float, scale: float) -> None:
+        """The watch's warning (:mod:`lexalm.watch`): where, how far the Lagrangian rose, the likely cause."""
+        seen = (f"stayed at {low:.3g} or more over the last {BLOCK} steps, {low / scale:.3g}x its largest of the "
+                f"loop's first {BLOCK} ({scale:.3g})," if math.isfinite(low) else "is not finite")  # fmt: skip
+        where = f"at step {steps} of the inner loop after outer iteration i={self._outer.iteration}"
+        warnings.warn(f"{type(self).__name__}: the Lagrangian {seen} {where}: the inner loop is unstable (SGD's "
+                      f"iterate diverges so; Adam's overshoots and may recover); "
+                      f"{plans.too_long(self._view(), self.optimizer)}", UnstableStepWarning, stacklevel=4)  # fmt: skip
 
     # ------------------------------------------------------------------ reading
     def _probed(self, view: View, parsed: Mapping[str, Rows]) -> None:
         """The method's probe of a Lagrangian's rows (:meth:`~lexalm.method.Method.probe`): eager (not compiled, not
         inside a ``torch.func`` transform) and with gradients on, through the Lagrangian's own ``view``; kept, as the
         step's gradient is, for the next update."""
-        if not self._method.probes or not torch.is_grad_enabled():
-            return
-        if not torch.compiler.is_compiling() and not torch._C._are_functorch_transforms_active():
+        if self._method.probes and _eager():
             self._probe = self._method.probe(view, self._state, parsed, self._probe, self._sync)
+
+    def _watched(self, lagrangian: Tensor) -> None:
+        """A Lagrangian for the watch (:mod:`lexalm.watch`): computed with gradients on, eagerly."""
+        if _eager():
+            self._watch.saw(lagrangian)
 
     def _view(self) -> View:
         """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""
@@ -170,6 +190,14 @@ class Shell(WrappedOptimizer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         if "feasibility_tol" in state:  # pickled by a lexalm whose tolerance was a plain attribute
             state = {**state, "_tol": state.pop("feasibility_tol")}
-        state = {"_checks_scale": False, "_probe": None, **state}  # (pickled before the scale check or probes)
+        state = {"_checks_scale": False, "_probe": None, "_watch": Watch(), **state}  # (pickled before these)
         super().__setstate__(state)
         self._sync = sync_for(self._process_group)
+
+
+def _eager() -> bool:
+    """Whether a Lagrangian is computed with gradients on and eagerly: not compiled, not inside a ``torch.func``
+    transform (the probe and the watch run only then)."""
+    if not torch.is_grad_enabled() or torch.compiler.is_compiling():
+        return False
+    return not torch._C._are_functorch_transforms_active()
