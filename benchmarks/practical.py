@@ -6,14 +6,16 @@ answers (issue 33's measurement; the tables of docs/source/theory.rst).
 classes of issue 33's items 1, 2, 4, 5 and 6) under every loop of ``practical_runs.py`` (Adam constant and cosine,
 AdamW, SGD with momentum at two rates, float32 LBFGS; ``NAME+idx``: outer updates over rows by index), one row per
 problem, loop and seed: the largest row violation of each satisfiable level above the lowest infeasible one (target
-<= 1e-3), that level's violation norm and the method's shift estimate against the exact least violation (within
-10%; whether the report's interval holds it), the objective against the exact one and against the oracle's on the
-same seed and loop (within 2%), the final statuses, the first update from 10 on with a wrong definite status, and the
-largest multiplier per level; then how many runs meet each target. The oracle (``--method oracle``) is the same loop
-and budget with a plain ALM (``method=IALM()``, every penalty ``schedules.Constant(100)``) on the shifted, feasible
-problem (each infeasible level's sets ``cones.Enlarged`` by the exact per-row shifts); the other methods run it too
-on each seed and loop (``--oracle-cache FILE`` keeps its runs between invocations). The exact answers are cvxpy's,
-level by level. One torch thread; 1-15 s a run (the MLP problems' 6000 steps are the slowest).
+<= 1e-3), that level's violation norm and the method's shift estimate against the exact least violation (within 10%;
+whether the report's interval holds it), the objective against the exact one and against the oracle's on the same
+seed and loop (within 2%), the final statuses, the first update from 10 on with a wrong definite status, and the
+largest multiplier per level, and whether an ``UnstableStepWarning`` came (a run that diverged should have had one
+first, one that did not none); then how many runs meet each target, of the runs it applies to. The oracle
+(``--method oracle``) is the same loop and budget with a plain ALM (``method=IALM()``, every penalty
+``schedules.Constant(100)``) on the shifted, feasible problem (each infeasible level's sets ``cones.Enlarged`` by
+the exact per-row shifts); the other methods run it too on each seed and loop (``--oracle-cache FILE`` keeps its
+runs between invocations). The exact answers are cvxpy's, level by level. One torch thread; 1-15 s a run (the MLP
+problems' 6000 steps are the slowest).
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ TARGETS = {
     "vs oracle": "objective <= oracle + 2% (levels held)",
     "no wrong status": "no wrong status from update 10",
     "statuses right": "final statuses right",
+    "warned first": "diverged: an unstable-step warning first, while finite",
+    "no warning": "did not diverge: no unstable-step warning",
 }
 
 
@@ -130,7 +134,10 @@ def _row(c: Case, run: Run, oracle: Run) -> str:
     statuses = ",".join(LETTER[s] for s in run.statuses) or "none"
     truth = ",".join(LETTER[s] for s in truths(c, run.method))
     if run.diverged:
-        return head + f"✗ diverged {run.diverged} |" + " |" * 4 + f" {statuses} ({truth}) | | | {run.seconds:.1f} |"
+        finite = "the Lagrangian still finite" if run.warned_finite else "at a non-finite Lagrangian"
+        said = f"warned in the inner loop before update {run.warned}, {finite}" if run.warned else "no warning before"
+        return (head + f"✗ diverged {run.diverged} ({said}) |" + " |" * 4
+                + f" {statuses} ({truth}) | | | {run.seconds:.1f} |")  # fmt: skip
     t = targets(run, c, oracle)
     mark = {True: "✓", False: "✗", None: ""}
     mine = run.method != "oracle"
@@ -140,9 +147,10 @@ def _row(c: Case, run: Run, oracle: Run) -> str:
     shift = f"{_pct(run.shift / v - 1)} {mark[t['shift']]} [{'∋' if t['interval'] else '∌'}]" if mine else "—"
     vs = f"{_pct(run.objective / oracle.objective - 1)} {mark[t['vs oracle']]}" if mine else "—"
     vs = "oracle diverged" if mine and oracle.diverged else vs
+    warned = "" if run.warned is None else f" ⚠ unstable-step warning before update {run.warned}"
     return (head + f"{above} {mark[t['held']]}{too} | {_pct(run.violation / v - 1)} {mark[t['violation']]} | "
             f"{shift} | {_pct(run.objective / e.objective - 1)} {mark[t['objective']]} | {vs} | "
-            f"{statuses} ({truth}) | {'—' if run.wrong_at is None else f'at {run.wrong_at}'} | "
+            f"{statuses} ({truth}){warned} | {'—' if run.wrong_at is None else f'at {run.wrong_at}'} | "
             f"{' / '.join(f'{x:.3g}' for x in run.max_lambda)} | {run.seconds:.1f} |")  # fmt: skip
 
 
@@ -163,10 +171,15 @@ def _summary(runs: list[tuple[Case, Run, Run]], method: str) -> None:
         rows.insert(0, (method, runs))
     for name, group in rows:
         met = [targets(r, c, o) for c, r, o in group]
-        counts = [("—" if all(m[k] is None for m in met) else f"{sum(bool(m[k]) for m in met)}/{len(met)}")
-                  for k in TARGETS]  # fmt: skip
+        counts = [_count([m[k] for m in met]) for k in TARGETS]
         diverged = sum(r.diverged is not None for _, r, _ in group)
         print(f"| {name} | {len(group)} | {diverged} | " + " | ".join(counts) + " |")
+
+
+def _count(met: list[bool | None]) -> str:
+    """How many runs meet a target, of those it applies to (``None``: not applicable)."""
+    applies = [m for m in met if m is not None]
+    return f"{sum(applies)}/{len(applies)}" if applies else "—"
 
 
 if __name__ == "__main__":

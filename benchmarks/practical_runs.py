@@ -29,7 +29,7 @@ import torch
 from practical_problems import Case, Residuals
 from torch import Tensor
 
-from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, UnstableStepWarning, cones, schedules
 
 ORACLE_PENALTY = 100.0
 """The oracle's penalty, every block, every outer iteration."""
@@ -143,6 +143,8 @@ class Run:
     max_lambda: list[float] = field(default_factory=list)  # per level
     seconds: float = 0.0
     diverged: str | None = None
+    warned: int | None = None  # the first outer update whose inner loop gave an UnstableStepWarning
+    warned_finite: bool | None = None  # whether the Lagrangians that first warning read were all finite
 
 
 def train(
@@ -167,10 +169,13 @@ def train(
     sched = cosine(alm, T_0=steps, eta_min=low) if lp.anneal else None
     batches = case.batches(torch.Generator().manual_seed(seed + 200)) if lp.optimizer != "lbfgs" else None
     rows = torch.Generator().manual_seed(seed + 300)
-    reports = []
+    reports, shown = [], set()
     try:
         for _ in range(outer):
-            _inner(case, alm, radii, model, steps, batches, sched)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", UnstableStepWarning)
+                _inner(case, alm, radii, model, steps, batches, sched)
+            _said(run, caught, len(reports) + 1, shown)
             with torch.no_grad():
                 alm.update_multipliers(radii.fit(_update(case, lp, model, rows)))
             reports.append(alm.report())
@@ -181,6 +186,18 @@ def train(
     _measure(run, case, alm, model, reports)
     run.seconds = time.perf_counter() - start
     return run
+
+
+def _said(run: Run, caught: list[warnings.WarningMessage], update: int, shown: set[str]) -> None:
+    """An inner loop's warnings: an unstable step's noted (the first update it came before), the rest shown once a
+    run."""
+    for w in caught:
+        if issubclass(w.category, UnstableStepWarning):
+            if run.warned is None:
+                run.warned, run.warned_finite = update, "is not finite" not in str(w.message)
+        elif str(w.message) not in shown:
+            shown.add(str(w.message))
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
 
 
 def _inner(case, alm, radii, model, steps: int, batches: Iterator | None, sched) -> None:
@@ -254,7 +271,9 @@ def targets(run: Run, case: Case, oracle: Run | None) -> dict[str, bool | None]:
     violation and shift estimate within 10% of the exact least violation, the report's interval around its largest
     row's exact shift, the
     objective within 2% of the exact one, at most 2% above the oracle's on the same seed and loop with the levels
-    above held, no wrong definite status from update 10 on, the final statuses right."""
+    above held, no wrong definite status from update 10 on, the final statuses right; a run that diverged was warned
+    of an unstable step before, at finite Lagrangians (``None`` for the others), one that did not never was (``None``
+    for the others)."""
     exact = case.exact
     v = exact.violations[exact.lowest_infeasible]
     ok, mine = run.diverged is None, run.method != "oracle"
@@ -271,4 +290,6 @@ def targets(run: Run, case: Case, oracle: Run | None) -> dict[str, bool | None]:
         "vs oracle": (held and beats) if mine else None,
         "no wrong status": ok and run.wrong_at is None,
         "statuses right": ok and run.statuses == truths(case, run.method),
+        "warned first": (run.warned is not None and bool(run.warned_finite)) if run.diverged else None,
+        "no warning": None if run.diverged else run.warned is None,
     }
