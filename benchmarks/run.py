@@ -68,6 +68,9 @@ def print_tables(data: dict) -> None:
         if group == "toy-car MLP step" and {"lexalm", "lexalm compiled"} <= impls.keys():
             ratio = impls["lexalm compiled"] / impls["lexalm"]
             rows.append([group, "torch.compile / eager", f"{ratio:.3f}", "–", "reported"])
+        if group.startswith("toy-car MLP: an outer update") and {"lexalm", "lexalm default"} <= impls.keys():
+            ratio = impls["lexalm default"] / impls["lexalm"]
+            rows.append([group, "lexalm default / lexalm (its probe)", f"{ratio:.3f}", "–", "reported"])
         if group == "tiny step" and {"hand", "lexalm", "cooper"} <= impls.keys():
             ours, theirs = impls["lexalm"] - impls["hand"], impls["cooper"] - impls["hand"]
             rows.append(

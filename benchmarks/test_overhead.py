@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from lexalm import IALM, ConstraintBlock, HierarchicalALM, cones
+from lexalm.methods.ladder import MORE
 
 # ---------------------------------------------------------------- (a) tiny problem
 C = torch.tensor([1.0, 2.0, 3.0])
@@ -21,8 +22,8 @@ def tiny_residuals(x):
 
 
 def tiny_lexalm(default: bool = False):
-    """The paper's method (the hand loop's math), or with ``default`` lexalm's default with every level frozen
-    (three witness updates: each level's term is then its enlarged set's, the most a step computes)."""
+    """The paper's method (the hand loop's math), or with ``default`` lexalm's default after three updates of zero
+    residuals (its Ladder: every level in force)."""
     x = torch.zeros(3, requires_grad=True)
     alm = HierarchicalALM(torch.optim.SGD([x], lr=0.01), [
         ConstraintBlock("a", cones.Nonnegative(), priority=0, shape=(1,)),
@@ -124,7 +125,8 @@ def mlp():
 
 def mlp_alm(opt: torch.optim.Optimizer, default: bool = False) -> HierarchicalALM:
     """The toy car's two blocks over the MLP benchmark's rows: B (braking) at priority 0, A (acceleration) at 1;
-    the paper's method (the hand loop's math), or with ``default`` lexalm's default with both levels frozen."""
+    the paper's method (the hand loop's math), or with ``default`` lexalm's default after two updates of zero
+    residuals (its Ladder: both levels in force)."""
     if not default:
         return HierarchicalALM(opt, [
             ConstraintBlock("ped", cones.Nonpositive(), priority=0, penalty=15.0, shape=(N,)),
@@ -134,7 +136,7 @@ def mlp_alm(opt: torch.optim.Optimizer, default: bool = False) -> HierarchicalAL
                                 ConstraintBlock("acc", cones.Nonpositive(), priority=1, shape=(N,))])  # fmt: skip
     with warnings.catch_warnings():  # no step has run: the method says it cannot see gradients, as it should
         warnings.simplefilter("ignore", RuntimeWarning)
-        for _ in range(2):  # witnesses: both levels frozen
+        for _ in range(2):
             alm.update_multipliers({"ped": torch.zeros(N), "acc": torch.zeros(N)})
     return alm
 
@@ -150,7 +152,9 @@ def mlp_setup():
     return net, opt, obs, target, v, index, vis
 
 
-def mlp_lexalm(default: bool = False):
+def mlp_lexalm(default: bool = False, settled: bool = True):
+    """One step of the paper's method or of the default; the default's past its probe (``settled``: the first
+    :data:`~lexalm.methods.ladder.MORE` Lagrangians after an update read its certificate, :func:`mlp_probe`)."""
     net, opt, obs, target, v, index, vis = mlp_setup()
     alm = mlp_alm(opt, default)
 
@@ -163,7 +167,23 @@ def mlp_lexalm(default: bool = False):
         lag.backward()
         alm.step()
 
-    return step
+    for _ in range(MORE if default and settled else 0):
+        step()
+    return (step, alm) if not settled else step
+
+
+def mlp_probe(default: bool):
+    """An outer update and the :data:`~lexalm.methods.ladder.MORE` steps after it, in which the default's probe reads
+    the pulls and pushes of its certificate (the paper's method: the same update and steps, no probe)."""
+    step, alm = mlp_lexalm(default, settled=False)
+
+    def loop():
+        with torch.no_grad():
+            alm.update_multipliers({"ped": torch.zeros(N), "acc": torch.zeros(N)})
+        for _ in range(MORE):
+            step()
+
+    return loop
 
 
 def mlp_lexalm_compiled():
@@ -210,6 +230,15 @@ def mlp_hand():
         opt.step()
 
     return step
+
+
+@pytest.mark.parametrize("impl", ["lexalm", "lexalm default"])
+def test_mlp_probe(benchmark, impl):
+    loop = mlp_probe(default=impl == "lexalm default")
+    benchmark.group = "toy-car MLP: an outer update and the 16 steps after it"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (the update's gradients: not every method sees a step)
+        benchmark.pedantic(loop, rounds=3, warmup_rounds=0)
 
 
 @pytest.mark.parametrize("impl", ["hand", "lexalm", "lexalm default", "lexalm compiled"])
