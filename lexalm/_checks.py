@@ -8,11 +8,13 @@ import numbers
 import os
 import sys
 
+import torch
 from torch import Tensor
 
 __all__ = ["bounded_int", "caller_level", "finite_real", "flag", "nonnegative_int", "positive_finite", "positive_int"]
 
 _PACKAGE = os.path.dirname(os.path.abspath(__file__)) + os.sep
+_OPTIM = os.path.dirname(os.path.abspath(torch.optim.__file__)) + os.sep  # (an LR scheduler wraps step there)
 
 
 def finite_real(value: object, what: str) -> float:
@@ -93,8 +95,9 @@ def bounded_int(value: object, what: str, lo: int, hi: int | None = None) -> int
 
 def caller_level() -> int:
     """The ``stacklevel`` that points a warning given by the function calling this one at the first frame outside
-    lexalm (the user's line), however deep inside the package the warning is given."""
+    lexalm and ``torch.optim`` (the user's line; an LR scheduler wraps the optimizer's ``step`` in ``torch.optim``),
+    however deep inside the package the warning is given."""
     frame, level = sys._getframe(2), 2  # the warning function's caller is level 2 from warnings.warn's view
-    while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE):
+    while frame is not None and frame.f_code.co_filename.startswith((_PACKAGE, _OPTIM)):
         frame, level = frame.f_back, level + 1
     return level

@@ -134,7 +134,9 @@ def too_long(view: View, optimizer: Optimizer) -> str:
     """The likely cause of an unstable inner loop, in words: the base optimizer's step against the penalties in force
     (an update's non-finite residuals, :mod:`lexalm.watch`'s warning)."""
     penalties = ", ".join(f"{n!r} {v:.3g}" for n, v in view.penalties.values.items())
-    rates = sorted({g["lr"] for g in optimizer.param_groups if isinstance(g.get("lr"), (int, float))})
+    given = [g.get("lr") for g in optimizer.param_groups]
+    scalar = [r for r in given if isinstance(r, (int, float)) or (isinstance(r, Tensor) and r.numel() == 1)]
+    rates = sorted({float(r) for r in scalar})  # (a tensor lr too, as torch.optim allows)
     lr = f" (the base optimizer's lr={', '.join(f'{r:g}' for r in rates)})" if rates else ""
     return (f"a step{lr} too long for the penalties {penalties} in force (a fixed step must stay below 2 / the "
             "curvature they give); try a smaller learning rate")  # fmt: skip

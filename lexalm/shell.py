@@ -21,6 +21,7 @@ from torch.optim import Optimizer
 
 from . import plan as plans
 from . import records
+from ._checks import caller_level
 from .chunks import Note
 from .distributed import sync_for
 from .method import Method, View
@@ -146,7 +147,8 @@ class Shell(WrappedOptimizer):
         where = f"at step {steps} of the inner loop after outer iteration i={self._outer.iteration}"
         warnings.warn(f"{type(self).__name__}: the Lagrangian {seen} {where}: the inner loop is unstable (SGD's "
                       f"iterate diverges so; Adam's overshoots and may recover); "
-                      f"{plans.too_long(self._view(), self.optimizer)}", UnstableStepWarning, stacklevel=4)  # fmt: skip
+                      f"{plans.too_long(self._view(), self.optimizer)}", UnstableStepWarning,
+                      stacklevel=caller_level())  # fmt: skip
 
     # ------------------------------------------------------------------ reading
     def _probed(self, view: View, parsed: Mapping[str, Rows]) -> None:

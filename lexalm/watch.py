@@ -23,6 +23,13 @@ bounds are ``tests/test_watch.py``'s.
 The watch reads the Lagrangian a training step uses: the last one computed with gradients on before the step,
 eagerly (not inside ``torch.compile`` or a ``torch.func`` transform: there it does not watch). It costs one host
 synchronization every :data:`BLOCK` steps.
+
+What it does not see (a red team's small scripts): a divergence confined to the rows some batches give (parameters
+per sample, rows by index: one step of a block rises, not four); one slower than 10x an inner loop, as every update
+restarts the scale, and any in inner loops of fewer than 8 steps, which are never compared; and where it can warn
+though the step is stable: batches of one sample from a heavy-tailed loss (the first 4 steps' largest is now and then
+small), data whose loss grows in the order given (unshuffled, sorted by difficulty), and a second Lagrangian
+computed with gradients on after the step's and before the step (the one watched).
 """
 
 from __future__ import annotations

@@ -135,3 +135,23 @@ def test_not_watched_without_gradients():
             with torch.no_grad():
                 alm.lagrangian(x.sum() * 0, {"eq": x * 10.0**t})
             alm.step()
+
+
+@pytest.mark.parametrize("scheduled", [False, True])
+def test_the_warning_points_at_the_users_step_and_names_a_tensor_lr(scheduled):
+    """With an LR scheduler attached (it wraps the optimizer's step in torch.optim) the warning still points at the
+    user's ``alm.step()`` (it pointed at torch/optim/lr_scheduler.py), and a tensor lr is named (it was left out)."""
+    x = torch.ones(1, requires_grad=True)
+    block = ConstraintBlock("eq", cones.Zero(), shape=(1,), penalty=schedules.Constant(10.0))
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=torch.tensor(0.25)), [block], method=IALM())
+    if scheduled:
+        torch.optim.lr_scheduler.LambdaLR(alm, lambda t: 1.0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UnstableStepWarning)
+        for _ in range(60):
+            alm.zero_grad()
+            alm.lagrangian(x.sum() * 0, {"eq": x}).backward()
+            alm.step()
+    said = [w for w in caught if issubclass(w.category, UnstableStepWarning)]
+    assert len(said) == 1 and said[0].filename == __file__
+    assert "lr=0.25" in str(said[0].message)
