@@ -159,9 +159,11 @@ class Shell(WrappedOptimizer):
             self._probe = self._method.probe(view, self._state, parsed, self._probe, self._sync)
 
     def _watched(self, lagrangian: Tensor) -> None:
-        """A Lagrangian for the watch (:mod:`lexalm.watch`): computed with gradients on, eagerly."""
-        if _eager():
-            self._watch.saw(lagrangian)
+        """A Lagrangian for the watch (:mod:`lexalm.watch`), computed with gradients on, eagerly: the watch sees it
+        when its backward runs (a hook), so that one computed for a log and never differentiated is not the step's."""
+        if _eager() and lagrangian.requires_grad:
+            value, watch = lagrangian.detach(), self._watch
+            lagrangian.register_hook(lambda grad: watch.saw(value))
 
     def _view(self) -> View:
         """What the method reads (the training step reads only this: a compiled step guards on nothing else)."""

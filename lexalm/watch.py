@@ -20,16 +20,16 @@ oracle that did not; 11 of the paper method's 49 others were, 9 of them Adam ove
 recovering: an unstable step that does not diverge (the warning says which optimizer does what). The closed-form
 bounds are ``tests/test_watch.py``'s.
 
-The watch reads the Lagrangian a training step uses: the last one computed with gradients on before the step,
-eagerly (not inside ``torch.compile`` or a ``torch.func`` transform: there it does not watch). It costs one host
-synchronization every :data:`BLOCK` steps.
+The watch reads the Lagrangian a training step uses: the last one whose backward ran before the step (a hook on
+it), computed eagerly (not inside ``torch.compile`` or a ``torch.func`` transform: there it does not watch); one
+computed for a log and never differentiated is not watched. It costs one host synchronization every :data:`BLOCK`
+steps.
 
 What it does not see (a red team's small scripts): a divergence confined to the rows some batches give (parameters
 per sample, rows by index: one step of a block rises, not four); one slower than 10x an inner loop, as every update
 restarts the scale, and any in inner loops of fewer than 8 steps, which are never compared; and where it can warn
 though the step is stable: batches of one sample from a heavy-tailed loss (the first 4 steps' largest is now and then
-small), data whose loss grows in the order given (unshuffled, sorted by difficulty), and a second Lagrangian
-computed with gradients on after the step's and before the step (the one watched).
+small), and data whose loss grows in the order given (unshuffled, sorted by difficulty).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ class Watch:
         self.steps, self.scale, self.warned = 0, 0.0, False
 
     def saw(self, lagrangian: Tensor) -> None:
-        """A Lagrangian computed with gradients on, eagerly (the step's, unless another follows before the step)."""
+        """A Lagrangian whose backward ran (the step's, unless another backward follows before the step)."""
         if not self.warned:
             self.pending = lagrangian.detach()
 

@@ -155,3 +155,24 @@ def test_the_warning_points_at_the_users_step_and_names_a_tensor_lr(scheduled):
     said = [w for w in caught if issubclass(w.category, UnstableStepWarning)]
     assert len(said) == 1 and said[0].filename == __file__
     assert "lr=0.25" in str(said[0].message)
+
+
+def test_a_lagrangian_computed_for_a_log_is_not_the_steps():
+    """A second Lagrangian with gradients on, never differentiated (a log of other residuals, 10^t larger each
+    step), between the step's backward and the step: not watched, as the watch sees a Lagrangian when its backward
+    runs (before, it watched the last one computed and warned at step 8). Gradient accumulation (two backward passes
+    of half the Lagrangian a step: lr 0.25 at penalty 10, beyond the bound) is still watched and warned of."""
+    for lr, accumulate in ((0.19, False), (0.25, True)):
+        x = torch.ones(1, requires_grad=True)
+        block = ConstraintBlock("eq", cones.Zero(), shape=(1,), penalty=schedules.Constant(10.0))
+        alm = HierarchicalALM(torch.optim.SGD([x], lr=lr), [block], method=IALM())
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UnstableStepWarning)
+            for t in range(60):
+                alm.zero_grad()
+                for _ in range(2 if accumulate else 1):
+                    (0.5 * alm.lagrangian(x.sum() * 0, {"eq": x})).backward()
+                alm.lagrangian(x.sum() * 0, {"eq": torch.full((1,), 10.0 ** min(t, 18))})  # the log's
+                alm.step()
+        said = [w for w in caught if issubclass(w.category, UnstableStepWarning)]
+        assert len(said) == (1 if accumulate else 0), (lr, [str(w.message) for w in said])
