@@ -70,14 +70,14 @@ class Watch:
 
     def restart(self) -> None:
         """A new inner loop (an outer update or a load): its first steps set the scale again."""
-        self.pending: Tensor | None = None  # the last Lagrangian computed for a step
+        self.pending: Tensor | None = None  # the last Lagrangian whose backward ran since the last step (detached)
         self.values: list[Tensor] = []
         self.steps, self.scale, self.warned = 0, 0.0, False
 
     def saw(self, lagrangian: Tensor) -> None:
-        """A Lagrangian whose backward ran (the step's, unless another backward follows before the step)."""
+        """A Lagrangian (detached) whose backward ran: the step's, unless another backward follows before the step."""
         if not self.warned:
-            self.pending = lagrangian.detach()
+            self.pending = lagrangian
 
     def stepped(self) -> tuple[int, float, float] | None:
         """After a step: every :data:`BLOCK` steps, ``(steps since the loop began, the block's smallest, the scale)``
@@ -89,11 +89,11 @@ class Watch:
         if len(self.values) < BLOCK:
             return None
         block = torch.stack(self.values).double().tolist()  # (one host synchronization)
-        self.values = []
-        if self.scale == 0 and all(math.isfinite(v) for v in block):  # the first block (not all 0) sets the scale
+        self.values, finite = [], all(math.isfinite(v) for v in block)
+        if self.scale == 0 and finite:  # the first block (not all 0) sets the scale
             self.scale = max(abs(v) for v in block)
             return None
         if not risen(self.scale, block):
             return None
         self.warned = True
-        return self.steps, min(block) if all(math.isfinite(v) for v in block) else math.nan, self.scale
+        return self.steps, min(block) if finite else math.nan, self.scale
