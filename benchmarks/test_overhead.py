@@ -152,9 +152,8 @@ def mlp_setup():
     return net, opt, obs, target, v, index, vis
 
 
-def mlp_lexalm(default: bool = False, settled: bool = True):
-    """One step of the paper's method or of the default; the default's past its probe (``settled``: the first
-    :data:`~lexalm.methods.ladder.MORE` Lagrangians after an update read its certificate, :func:`mlp_probe`)."""
+def mlp_parts(default: bool = False):
+    """One step of the paper's method or of the default on the MLP, and its ALM."""
     net, opt, obs, target, v, index, vis = mlp_setup()
     alm = mlp_alm(opt, default)
 
@@ -167,15 +166,22 @@ def mlp_lexalm(default: bool = False, settled: bool = True):
         lag.backward()
         alm.step()
 
-    for _ in range(MORE if default and settled else 0):
+    return step, alm
+
+
+def mlp_lexalm(default: bool = False):
+    """:func:`mlp_parts`' step; the default's past its probe (the first :data:`~lexalm.methods.ladder.MORE`
+    Lagrangians after an update read its certificate: :func:`mlp_probe`)."""
+    step, _ = mlp_parts(default)
+    for _ in range(MORE if default else 0):
         step()
-    return (step, alm) if not settled else step
+    return step
 
 
 def mlp_probe(default: bool):
     """An outer update and the :data:`~lexalm.methods.ladder.MORE` steps after it, in which the default's probe reads
     the pulls and pushes of its certificate (the paper's method: the same update and steps, no probe)."""
-    step, alm = mlp_lexalm(default, settled=False)
+    step, alm = mlp_parts(default)
 
     def loop():
         with torch.no_grad():
