@@ -138,3 +138,17 @@ def test_a_preview_s_shapes_are_its_tables_without_copying_them():
             assert view.shape(name) == want, (name, writes)
             assert view._cache == {}, writes  # nothing materialized
             assert view._table("multipliers", name)[0] == want, (name, writes)  # as the materialized preview
+
+
+def test_a_preview_then_more_writes_reads_only_the_tables_they_write():
+    """TablesView.then keeps the tables the view has read that the new writes leave alone (the same tensor, not a
+    second copy) and applies the new writes to the ones they touch (values by hand)."""
+    from lexalm.tables import Tables, Write
+
+    blocks = {n: ConstraintBlock(n, cones.Zero(), shape=(3,)) for n in ("a", "b")}
+    tables = Tables(blocks, torch.device("cpu"), ("multipliers",))
+    first = tables.preview([Write.allocate("multipliers", n, (3,)) for n in blocks])
+    a, b = first.values("multipliers", "a"), first.values("multipliers", "b")
+    after = first.then([Write.rows("multipliers", "b", torch.tensor([1]), torch.tensor([5.0]))])
+    assert after.values("multipliers", "a") is a
+    assert after.values("multipliers", "b").tolist() == [0.0, 5.0, 0.0] and b.tolist() == [0.0, 0.0, 0.0]
