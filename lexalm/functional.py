@@ -23,7 +23,7 @@ most texts report :math:`\mu = -\lambda`).
 from __future__ import annotations
 
 import warnings
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
@@ -34,9 +34,11 @@ Reduction = Literal["uniform", "mean", "sum"]
 """A block's reduction (see :mod:`lexalm.weights`); the functions here take ``"mean"`` or ``"sum"``."""
 
 __all__ = [
+    "MultiplierStep",
     "Reduction",
     "displacement",
     "distance_term",
+    "multiplier_step",
     "multiplier_update",
     "penalized_displacement",
     "penalty_term",
@@ -177,3 +179,30 @@ def shift_estimate(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSe
         [1.0, 0.0]
     """
     return c - cone.project(c - lam / gamma)
+
+
+class MultiplierStep(NamedTuple):
+    r"""An outer update's two per-row results (:func:`multiplier_step`).
+
+    Attributes:
+        multipliers: :math:`\lambda^{+}`, :func:`multiplier_update`'s.
+        shift: :math:`c - P_{\mathcal K}(z)`, :func:`shift_estimate`'s.
+    """
+
+    multipliers: Tensor
+    shift: Tensor
+
+
+def multiplier_step(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSet) -> MultiplierStep:
+    r""":func:`multiplier_update` and :func:`shift_estimate` at once, from one shifted point
+    :math:`z = c - \lambda/\gamma` computed once: the same values, bit for bit, in fewer passes over the rows.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones, functional as F
+        >>> step = F.multiplier_step(torch.tensor([1.0, -2.0]), torch.tensor([-1.0, 0.0]), 2.0, cones.Nonpositive())
+        >>> step.multipliers.tolist(), step.shift.tolist()
+        ([-3.0, -0.0], [1.0, 0.0])
+    """
+    z = (lam / gamma).neg_().add_(c)  # c - lam/gamma, bit for bit, in one new tensor
+    return MultiplierStep(-gamma * cone.displacement(z), c - cone.project(z))

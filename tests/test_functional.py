@@ -53,3 +53,26 @@ def test_mean_reduction_is_the_sum_with_inputs_scaled_by_1_over_n():
     assert torch.isclose(mean, F.penalty_term(c, lam / n, gamma / n, cones.Nonpositive(), "sum"))
     upd = F.multiplier_update(c, lam, gamma, cones.Nonpositive())
     assert torch.allclose(upd / n, F.multiplier_update(c, lam / n, gamma / n, cones.Nonpositive()))
+
+
+def test_multiplier_step_is_the_update_and_the_shift_estimate_bit_for_bit_for_every_cone():
+    g = torch.Generator().manual_seed(5)
+    for cone, shape in ((cones.Nonpositive(), (7, 2)), (cones.Nonnegative(), (7,)), (cones.Zero(), (7,)),
+                        (cones.SecondOrder(), (7, 3)), (cones.Box(-0.5, 0.2), (7, 2)),
+                        (cones.Enlarged(cones.SecondOrder(), torch.rand(7, generator=g)), (7, 3))):  # fmt: skip
+        for dtype in (torch.float32, torch.float64):
+            c, lam = torch.randn(shape, generator=g, dtype=dtype), 3 * torch.randn(shape, generator=g, dtype=dtype)
+            gamma = torch.tensor(2.7, dtype=dtype)
+            new, shift = F.multiplier_step(c, lam, gamma, cone)
+            assert torch.equal(new, F.multiplier_update(c, lam, gamma, cone)), (cone, dtype)
+            assert torch.equal(shift, F.shift_estimate(c, lam, gamma, cone)), (cone, dtype)
+    # by hand: z = c - lam/gamma = (1.5, -2); lam+ = -2 max(z, 0) = (-3, 0); shift = c - min(z, 0) = (1, 0)
+    step = F.multiplier_step(torch.tensor([1.0, -2.0]), torch.tensor([-1.0, 0.0]), 2.0, cones.Nonpositive())
+    assert step.multipliers.tolist() == [-3.0, 0.0] and step.shift.tolist() == [1.0, 0.0]
+
+
+def test_multiplier_step_leaves_its_inputs_alone():
+    c, lam = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([-1.0, 0.0, -4.0])
+    c0, lam0 = c.clone(), lam.clone()
+    F.multiplier_step(c, lam, torch.tensor(2.0), cones.Nonpositive())
+    assert torch.equal(c, c0) and torch.equal(lam, lam0)

@@ -43,12 +43,11 @@ class IALM(Method[None]):
 
     def evaluate(self, view: View, state: None, name: str, rows: Rows) -> ChunkResult:
         block, gamma = view.problem.blocks[name], view.penalties.tensors[name]
-        lam = view.tables.gather("multipliers", name, rows)
         with torch.no_grad():
             c = rows.values.detach()
-            new = F.multiplier_update(c, lam, gamma, block.cone).to(block.dtype)
-            stats = RowStats.of(block.cone.displacement(c), F.shift_estimate(c, lam, gamma, block.cone))
-        return ChunkResult(rows.index, new, stats)
+            new, shift = F.multiplier_step(c, view.tables.gather("multipliers", name, rows), gamma, block.cone)
+            stats = RowStats.of(block.cone.displacement(c), shift)
+        return ChunkResult(rows.index, new.to(block.dtype), stats)
 
     def advance(
         self, view: View, state: None, results: Mapping[str, list[ChunkResult]], gradient: Tensor | None

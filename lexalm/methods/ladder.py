@@ -202,8 +202,9 @@ class Ladder(Method[LadderState]):
         with torch.no_grad():
             c, cone = rows.values.detach(), self._set(view, state, name, rows)
             held = phase == "hold"
-            new = lam.to(block.dtype, copy=True) if held else F.multiplier_update(c, lam, gamma, cone).to(block.dtype)
-            estimate = F.shift_estimate(c, lam, gamma, cone).to(block.dtype)
+            step = F.multiplier_step(c, lam, gamma, cone)
+            new = lam.to(block.dtype, copy=True) if held else step.multipliers.to(block.dtype)
+            estimate = step.shift.to(block.dtype)
             old, seen = view.tables.gather("estimates", name, rows), view.tables.gather("seen", name, rows)
             estimate = torch.where(seen > 0, self.ema * old + (1 - self.ema) * estimate, estimate)
             shifted = state.level(view.problem.level_of[name]).shifted

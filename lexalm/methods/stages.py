@@ -241,8 +241,7 @@ class Stages(Method[StagedState]):
             if level < state.stage:
                 s = view.tables.gather("shifts", name, rows)
                 shifted = c.to(s.dtype) - s  # in the block's dtype, as its shift is kept: no rounding gap between them
-                new = F.multiplier_update(shifted, lam, gamma, block.cone)
-                left = F.shift_estimate(shifted, lam, gamma, block.cone)  # what the shifted constraint still misses
+                new, left = F.multiplier_step(shifted, lam, gamma, block.cone)  # left: what the shifted one misses
                 return ChunkResult(rows.index, new, RowStats.of(violation, s + left), gap=row_max_abs(left))
             if level == state.stage:
                 estimate = violation.to(block.dtype, copy=True)  # as the table keeps it (never the user's tensor)
