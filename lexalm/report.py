@@ -67,10 +67,9 @@ class RowStats:
     @classmethod
     def of(cls, violation: Tensor, shift: Tensor) -> RowStats:
         """The figures of rows with displacements ``violation`` and shift vectors ``shift``, each ``(R, ...)``."""
-        v, s = row_norms(violation), row_norms(shift)
-        if v.numel() == 0:
-            return cls(torch.zeros(4, dtype=v.dtype, device=v.device), 0)
-        return cls(torch.stack([_norm(v), v.max(), _norm(s), s.max()]), v.shape[0])
+        if violation.shape[0] == 0:
+            return cls(torch.zeros(4, dtype=violation.dtype, device=violation.device), 0)
+        return cls(torch.stack([*_figures(violation), *_figures(shift)]), violation.shape[0])
 
     def merge(self, other: RowStats) -> RowStats:
         """The figures of the union of two disjoint row sets."""
@@ -93,11 +92,14 @@ class RowStats:
         return Figures(a, b, c, d)
 
 
-def _norm(x: Tensor) -> Tensor:
-    """The 2-norm of a 1-D tensor of non-negative values, scaled by its max so that it cannot overflow."""
-    top = x.max()
+def _figures(x: Tensor) -> tuple[Tensor, Tensor]:
+    """The 2-norm over the rows of ``x`` (``(R, ...)``, ``R > 0``) and its largest row norm. The norm is taken of
+    the row norms scaled by their largest, so that it neither overflows nor underflows; one tensor of ``R`` row
+    norms is made, divided in place, and freed before the caller's next."""
+    norms = row_norms(x)
+    top = norms.amax()
     scale = torch.where(top > 0, top, torch.ones_like(top))
-    return scale * torch.linalg.vector_norm(x / scale)
+    return scale * torch.linalg.vector_norm(norms.div_(scale)), top
 
 
 @dataclass(frozen=True)
