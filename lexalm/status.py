@@ -70,12 +70,11 @@ the shift; a feasible lowest level reads feasible once its figures stop moving b
 from __future__ import annotations
 
 import math
+import operator
 import statistics
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
-
-import torch
 
 if TYPE_CHECKING:
     from .state import OuterState
@@ -164,38 +163,75 @@ def limit(rates: Sequence[Sequence[float]], y: Sequence[float]) -> Limit:
 
 
 def limits(rates: Sequence[Sequence[float]], ys: Sequence[Sequence[float]]) -> list[Limit]:
-    """:func:`limit` of each of ``ys`` over the same ``rates``: the columns are chosen once, from the rates."""
+    """:func:`limit` of each of ``ys`` over the same ``rates``: the columns are chosen once, from the rates.
+
+    Plain float64 arithmetic on the host (a window holds at most about 72 points and 4 columns): an outer update
+    fits every level's window twice, and tensors this small would cost more to dispatch than to compute.
+    """
     n = len(ys[0])
     if n < MIN_POINTS:
         return [Limit(max(y[-1], 0.0) if n else math.nan, math.inf) for y in ys]
-    x = torch.tensor([list(r) for r in rates], dtype=torch.float64)
-    u = x / x.abs().amax(dim=0).clamp_min(1e-300)  # well-scaled columns in [-1, 1]
-    candidates = [*u.T]
+    candidates = []
+    for column in zip(*rates, strict=True):  # well-scaled: in [-1, 1]
+        scale = max(max(map(abs, column)), 1e-300)
+        candidates.append([v / scale for v in column])
     if candidates and n >= len(candidates) + 4:
-        candidates.append(u[:, 0] ** 2)
-    columns = [torch.ones(n, dtype=torch.float64)]
-    for c in candidates:
-        q, _ = torch.linalg.qr(torch.stack(columns, dim=1))
-        if float((c - q @ (q.T @ c)).norm()) > DISTINCT * float(c.norm()):
+        candidates.append([v * v for v in candidates[0]])
+    columns, basis = [[1.0] * n], [[1.0 / math.sqrt(n)] * n]
+    for c in candidates:  # Gram-Schmidt: the part of c outside the span of the columns taken
+        rest = list(c)
+        for q in basis:
+            dot = _dot(q, rest)
+            rest = [r - dot * v for r, v in zip(rest, q, strict=True)]
+        left = math.sqrt(_dot(rest, rest))
+        if left > DISTINCT * math.sqrt(_dot(c, c)):
             columns.append(c)
+            basis.append([r / left for r in rest])
     if len(columns) == 1:
         return [Limit(max(y[-1], 0.0), max(abs(yi - y[-1]) for yi in y)) for y in ys]
-    A = torch.stack(columns, dim=1)
     out = []
-    for y, (value, se) in zip(ys, _fit(A, torch.tensor([list(y) for y in ys], dtype=torch.float64).T), strict=True):
-        floor = 1e-12 * max(abs(v) for v in y)  # rounding: exact fits stay exact
+    for y, (value, se) in zip(ys, _fit(columns, ys), strict=True):
+        floor = 1e-12 * max(map(abs, y))  # rounding: exact fits stay exact
         out.append(Limit(max(value, 0.0), SPREAD * se + floor))
     return out
 
 
-def _fit(A: torch.Tensor, Y: torch.Tensor) -> list[tuple[float, float]]:
-    """Least squares on full-rank ``A`` for each column of ``Y``: the intercept and its standard error."""
-    inverse = torch.linalg.inv(A.T @ A)
-    coef = inverse @ (A.T @ Y)
-    dof = A.shape[0] - A.shape[1]
-    sq = (Y - A @ coef).square().sum(dim=0).tolist()
-    return [(c, math.sqrt(max((r / dof if dof > 0 else math.inf) * float(inverse[0, 0]), 0.0)))
-            for c, r in zip(coef[0].tolist(), sq, strict=True)]  # fmt: skip
+def _dot(a: Sequence[float], b: Sequence[float]) -> float:
+    return sum(map(operator.mul, a, b))
+
+
+def _fit(columns: list[list[float]], ys: Sequence[Sequence[float]]) -> list[tuple[float, float]]:
+    r"""Least squares on the full-rank columns (the intercept's first) for each of ``ys``: the intercept and its
+    standard error, :math:`\hat\beta = (A^\top A)^{-1} A^\top y`, :math:`\operatorname{se} = (\hat\sigma^2
+    [(A^\top A)^{-1}]_{00})^{1/2}`."""
+    inverse = _inverse([[_dot(a, b) for b in columns] for a in columns])
+    dof = len(columns[0]) - len(columns)
+    out = []
+    for y in ys:
+        aty = [_dot(a, y) for a in columns]
+        coef = [_dot(row, aty) for row in inverse]
+        rest = list(y)
+        for c, a in zip(coef, columns, strict=True):
+            rest = [r - c * v for r, v in zip(rest, a, strict=True)]
+        sq = _dot(rest, rest)
+        out.append((coef[0], math.sqrt(max((sq / dof if dof > 0 else math.inf) * inverse[0][0], 0.0))))
+    return out
+
+
+def _inverse(g: list[list[float]]) -> list[list[float]]:
+    """The inverse of a small symmetric positive definite matrix (Gauss-Jordan, partial pivoting)."""
+    k = len(g)
+    m = [[*row, *(1.0 if i == j else 0.0 for j in range(k))] for i, row in enumerate(g)]
+    for col in range(k):
+        pivot = max(range(col, k), key=lambda r: abs(m[r][col]))
+        m[col], m[pivot] = m[pivot], m[col]
+        top = m[col][col]
+        m[col] = [v / top for v in m[col]]
+        for r in range(k):
+            if r != col and m[r][col] != 0.0:
+                factor = m[r][col]
+                m[r] = [v - factor * w for v, w in zip(m[r], m[col], strict=True)]
+    return [row[k:] for row in m]
 
 
 def window(points: Sequence[Point]) -> Sequence[Point]:

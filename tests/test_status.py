@@ -41,6 +41,24 @@ def test_limit_is_exact_on_series_in_its_rates():
     assert limit([[1.0], [0.5]], [1.0, 0.5]).error == math.inf  # two points: not determined
 
 
+def test_a_noisy_limit_and_its_error_are_least_squares_in_the_rates():
+    """Against torch's float64 least squares: the intercept of y over (1, x, x^2) and SPREAD standard errors of
+    it, sigma^2 [(A^T A)^-1]_00 with sigma^2 the residual sum of squares over n - 3 (plus the rounding floor)."""
+    from lexalm.status import SPREAD
+
+    g = torch.Generator().manual_seed(2)
+    for n in (7, 12, 40):
+        x = 1 / (3 * torch.arange(1, n + 1, dtype=torch.float64))
+        y = 0.7 + 2 * x - 5 * x**2 + 0.01 * torch.randn(n, generator=g, dtype=torch.float64)
+        A = torch.stack([torch.ones(n, dtype=torch.float64), x, x**2], dim=1)
+        coef = torch.linalg.lstsq(A, y[:, None]).solution[:, 0]
+        sigma2 = float((y - A @ coef).square().sum()) / (n - 3)
+        se = math.sqrt(sigma2 * float(torch.linalg.inv(A.T @ A)[0, 0]))
+        fit = limit([[v] for v in x.tolist()], y.tolist())
+        assert fit.value == pytest.approx(float(coef[0]), rel=1e-9)
+        assert fit.error == pytest.approx(SPREAD * se + 1e-12 * float(y.abs().max()), rel=1e-9)
+
+
 def test_decide_reads_the_three_regimes():
     rates = [1 / (3 * (i + 1) ** 2) for i in range(12)]
     to_zero = [Point(i + 1, (r,), 50 * r, 50 * r) for i, r in enumerate(rates)]
