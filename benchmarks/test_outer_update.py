@@ -40,8 +40,9 @@ def bare_update():
 
     def one(lam, c, idx, gamma):
         assert bool(torch.isfinite(c).all())
-        assert int(idx.min()) >= 0 and int(idx.max()) < lam.shape[0]
-        assert not bool((torch.bincount(idx, minlength=lam.shape[0]) > 1).any())
+        lo, hi = torch.aminmax(idx)
+        assert int(lo) >= 0 and int(hi) < lam.shape[0]
+        assert int(torch.bincount(idx, minlength=lam.shape[0]).amax()) <= 1
         old = lam[idx]
         z = c - old / gamma
         lam.index_copy_(0, idx, -gamma * z.clamp(min=0))

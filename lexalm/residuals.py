@@ -149,17 +149,18 @@ def check_values(block: ConstraintBlock, rows: Rows, context: Callable[[], str] 
     if rows.index is None or rows.index.numel() == 0:
         return
     n = table_shape(block, rows.shape)[0]
-    lo, hi = int(rows.index.min()), int(rows.index.max())
+    lo, hi = torch.stack(torch.aminmax(rows.index)).tolist()  # one pass, one sync
     if lo < 0 or hi >= n:
         raise ValueError(f"{where}: index out of range [0, {n}): min {lo}, max {hi}")
     # rows given twice: a chunk of a few rows costs its own size (sorted), never the block's; a large part of the
     # block one pass over it (counted), which is as much
     if 4 * rows.index.numel() >= n:
-        repeated = (torch.bincount(rows.index, minlength=n) > 1).nonzero()[:, 0]
+        counts = torch.bincount(rows.index, minlength=n)
+        repeated = (counts > 1).nonzero()[:, 0] if int(counts.amax()) > 1 else None
     else:
         ordered = rows.index.sort().values
         repeated = ordered[1:][ordered[1:] == ordered[:-1]]
-    if repeated.numel():
+    if repeated is not None and repeated.numel():
         dup = int(repeated[0])
         raise ValueError(f"{where}: index has duplicates (row {dup} appears {int((rows.index == dup).sum())} times)")
 
