@@ -253,7 +253,7 @@ class HierarchicalALM(Shell):
         the counter unchanged. For data in chunks use :meth:`outer_update`.
         """
         with self.outer_update() as update:
-            update.add(residuals)
+            update._add(residuals, copy=False)  # committed on return: the caller's indices cannot change meanwhile
 
     def outer_update(self) -> OuterUpdate:
         """A chunked outer update: ``with alm.outer_update() as u: u.add({...}); u.add({...})``.

@@ -159,13 +159,18 @@ class OuterUpdate:
 
     def add(self, residuals: Mapping[str, Residual]) -> None:
         """Validate and stage one chunk: residuals of some blocks, some rows each."""
+        self._add(residuals, copy=True)
+
+    def _add(self, residuals: Mapping[str, Residual], copy: bool) -> None:
+        """:meth:`add`; ``copy=False`` keeps the caller's index tensors, for a chunk committed before the caller
+        gets control back (:meth:`HierarchicalALM.update_multipliers <lexalm.HierarchicalALM.update_multipliers>`)."""
         if not self._open:
             raise RuntimeError("this outer update is closed; start another with alm.outer_update()")
         self._check_current()
         staged, now = self._staged, self._host.host_now()
         # the indices copied: a buffer the caller refills for the next chunk must not move these rows
         parsed = {
-            n: r if r.index is None else replace(r, index=r.index.clone())
+            n: r if r.index is None or not copy else replace(r, index=r.index.clone())
             for n, r in now.parse(residuals, require_all=False).items()
         }
         masks: dict[str, Tensor] = {}

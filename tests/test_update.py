@@ -7,6 +7,8 @@ is λ ← min(0, λ - γ r) (the projection onto -K° = R_-), so residuals r = (
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -152,3 +154,24 @@ def test_a_preview_then_more_writes_reads_only_the_tables_they_write():
     after = first.then([Write.rows("multipliers", "b", torch.tensor([1]), torch.tensor([5.0]))])
     assert after.values("multipliers", "a") is a
     assert after.values("multipliers", "b").tolist() == [0.0, 5.0, 0.0] and b.tolist() == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the default's: no gradients (no step ran)
+@pytest.mark.parametrize("method", [IALM(), None], ids=["IALM", "default"])
+def test_update_multipliers_keeps_nothing_of_the_callers_index(method):
+    """update_multipliers stages its one chunk without copying the index (it commits before returning): the index
+    refilled afterwards, as a loop's buffer is, moves nothing of the ALM's."""
+    x = torch.zeros(2, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.SGD([x], lr=0.1), [
+        ConstraintBlock("r", cones.Nonpositive(), shape=(6,), penalty=2.0 if method else None),
+        ConstraintBlock("s", cones.Nonpositive(), priority=1, penalty=1.0 if method else None)],
+        check_schedules=False, **({"method": method} if method else {}))  # fmt: skip
+    index = torch.tensor([4, 0, 2])
+    for _ in range(3):
+        alm.update_multipliers({"r": (torch.tensor([1.0, -1.0, 3.0]), index), "s": torch.tensor([0.5])})
+    before = copy.deepcopy(alm.state_dict())
+    index.copy_(torch.tensor([1, 3, 5]))
+    after = alm.state_dict()
+    assert torch.equal(before["multipliers"]["r"], after["multipliers"]["r"])
+    assert alm.multipliers("r")[[1, 3, 5]].abs().sum() == 0  # the rows never given hold no multiplier
+    assert repr(before) == repr(after)
