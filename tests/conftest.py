@@ -33,6 +33,7 @@ SLOW = {
         "test_exact_inner_solves_reach_1e_6_by_30_with_no_wrong_status_from_10",
         "test_the_printed_shift_interval_holds_the_exact_shift",
         "test_a_level_touching_a_curved_one_above_reaches_1e_5_by_30",
+        "test_the_documented_lbfgs_driver_reaches_1e_6_by_100_on_the_touching_cases",
         "test_the_default_is_invariant_to_a_common_scale_of_residuals_with_tolerance",
         "test_under_adam_an_infeasible_level_s_multipliers_stop_growing_once_its_shift_is_known",
     ),

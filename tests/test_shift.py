@@ -34,6 +34,7 @@ from problems import (
     touching_case,
 )
 from test_staged import cylinder_case, random_cases
+from torch import Tensor
 
 from lexalm import IALM, ConstraintBlock, HierarchicalALM, ShiftAware, cones
 from lexalm.cones import Enlarged
@@ -123,6 +124,42 @@ def test_a_level_touching_a_curved_one_above_reaches_1e_5_by_30(case):
     assert errors(case, xs)[-1] <= 1e-5
     right = truth(case)
     assert all(not wrong(s, right) for s in statuses_from(case, reports))
+
+
+def run_lbfgs(case: Case, outer: int) -> tuple[HierarchicalALM, list[Tensor]]:
+    """The default method under the LBFGS driver of :class:`lexalm.ShiftAware`'s docstring (max_iter 200,
+    tolerance_grad 1e-12, tolerance_change 1e-15, strong Wolfe; one step a closure per outer iteration), float64."""
+    x = torch.tensor(case.c, dtype=F64, requires_grad=True)
+    opt = torch.optim.LBFGS([x], max_iter=200, line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+                            tolerance_change=1e-15)  # fmt: skip
+    blocks = [ConstraintBlock(f"b{k}", b.cone, priority=b.level, shape=b.shape, reduction="sum", dtype=F64)
+              for k, b in enumerate(case.blocks)]  # fmt: skip
+    alm = HierarchicalALM(opt, blocks)
+    target = torch.tensor(case.c, dtype=F64)
+
+    def closure() -> Tensor:
+        alm.zero_grad()
+        loss = alm.lagrangian(0.5 * (x - target).square().sum(), residuals(case, x))
+        loss.backward()
+        return loss
+
+    xs = []
+    for _ in range(outer):
+        alm.step(closure)
+        alm.update_multipliers(residuals(case, x.detach()))
+        xs.append(x.detach().clone())
+    return alm, xs
+
+
+@pytest.mark.parametrize("case", TOUCHING, ids=lambda c: c.name)
+def test_the_documented_lbfgs_driver_reaches_1e_6_by_100_on_the_touching_cases(case):
+    """The pin grows at every update whose parameters moved, not only after a stationary inner solve: LBFGS's last
+    solves stop at a gradient of 1e-6 to 1e-4 (round-off of the pin's multipliers in the value). Before, four of these
+    seven ended short at 100: touch-1 1.2e-3, touch-2 1.2e-4, touch-soc-0 4.0e-5, touch-soc-1 1.1e-5."""
+    alm, xs = run_lbfgs(case, 100)
+    errs = errors(case, xs)
+    assert errs[-1] <= 1e-6, f"error {errs[-1]:.2e} at 100 (1e-6 from {reached(errs, 1e-6)})"
+    assert [lv.status for lv in alm.report().levels] == truth(case)
 
 
 def _exact_shift_max(case: Case, level: int) -> float:

@@ -4,11 +4,18 @@ stage and grow it at the updates after.
 Where a level, shifted, touches a curved level above it at one point, the shifted problem has no multiplier and
 its ALM drifts. So a stage that ended on ``tol`` with a stationary inner solve hands its level's distance gradient
 on: the level's multipliers start at :math:`-w\hat s`, and the multipliers of the levels down to it, which then
-cancel in the gradient (a *null combination* :math:`\nu`), become the pin (:func:`made`). At each later update with
-a stationary inner solve whose parameters moved by more than ``tol``, :math:`T\nu` is added with
+cancel in the gradient (a *null combination* :math:`\nu`), become the pin (:func:`made`). At each later update whose
+parameters moved by more than ``tol``, :math:`T\nu` is added with
 :math:`T = 1, 2, 4, \dots` while its round-off stays below :data:`PIN_ROUNDOFF` of ``grad_tol``; where the
 parameters moved more after each of :data:`RISES` growths in a row, the pin pushes instead of holding: those growths
 are taken back and it grows no more (:func:`grown`).
+
+A growth does not wait for a stationary inner solve: under LBFGS the last stage's solves end at a gradient of
+1e-6 to 1e-4, whose line search no longer sees the Lagrangian fall through the round-off of the pin's large
+multipliers, so a pin that waited grew at few updates, or stopped for good where the iterate it held stopped
+moving: the LBFGS driver of :class:`~lexalm.ShiftAware`'s docstring left four of the tests' seven touching cases
+1e-5 to 1e-3 from the answer at 100 outer iterations; growing at every update that moves, all seven are within 1e-6
+(``tests/test_shift.py``).
 """
 
 from __future__ import annotations
@@ -50,10 +57,11 @@ def made(
 
 
 def grown(
-    view: View, tables: TablesView, pin: Pin | None, stationary: bool, tol: float, grad_tol: float
+    view: View, tables: TablesView, pin: Pin | None, tol: float, grad_tol: float
 ) -> tuple[Pin | None, list[Write]]:
-    """The pin after an update, and the multipliers' writes: added at its scale, the scale doubled, where the inner
-    solve was stationary, the parameters moved by more than ``tol`` since the last update, and the doubled pin's
+    """The pin after an update, and the multipliers' writes: added at its scale, the scale doubled, where the
+    parameters moved by more than ``tol`` since the last update (whether the inner solve was stationary or not), and
+    the doubled pin's
     round-off in the gradient (its largest entry times the dtype's eps) stays below :data:`PIN_ROUNDOFF` of
     ``grad_tol``. Where the parameters moved more after each of :data:`RISES` growths in a row than before it, the
     pin pushes the iterate instead of holding it (the combination is null only up to the stage's last gradient: on
@@ -63,7 +71,7 @@ def grown(
         return None, []
     now, before, last = copies(view.parameters()), pin.params, pin.moved
     pin = replace(pin, params=now, moved=None)  # (a growth is judged at the next update only)
-    if pin.frozen or not stationary or before is None or not pin.combination or [a.shape for a in now] != [
+    if pin.frozen or before is None or not pin.combination or [a.shape for a in now] != [
             b.shape for b in before]:  # fmt: skip
         return replace(pin, rises=0), []  # (parameters added or reshaped since the last update: not known)
     moved = max((float((a - b).abs().max()) for a, b in zip(now, before, strict=True) if a.numel()), default=0.0)

@@ -38,8 +38,8 @@ half-space shifted onto a cone), the shifted problem has no multiplier and its A
 stage that ended on ``tol`` with a stationary inner solve hands its level's distance gradient on:
 the level's multipliers start at :math:`-w\hat s`, and the multipliers of the levels down to it,
 which then cancel in the gradient (a *null combination* :math:`\nu`), become a *pin*: at each
-later update with a stationary inner solve whose parameters moved by more than ``tol``,
-:math:`T\nu` is added with :math:`T = 1, 2, 4, \dots` while its round-off stays below
+later update whose parameters moved by more than ``tol`` (stationary or not: the pin is what makes the
+solve reachable), :math:`T\nu` is added with :math:`T = 1, 2, 4, \dots` while its round-off stays below
 :data:`PIN_ROUNDOFF` of ``grad_tol``; where the parameters moved more after each of :data:`RISES`
 growths in a row, the pin pushes instead of holding: those growths are taken back and it grows
 no more (:mod:`lexalm.methods.pin`). It pins the directions in which curved levels part (see the theory page).
@@ -265,8 +265,8 @@ class Stages(Method[StagedState]):
             if state.pin is None:  # (the gradient is read only for the pin)
                 return Advance(state, tuple(writes))
             grad = gradient_norm(view, gradient, notes, NO_GRADIENT)
-            progress, stationary = state.progress.stationary(grad, self.grad_tol)
-            pin, grown = pins.grown(view, tables, state.pin, stationary, self.tol, self.grad_tol)
+            progress, _ = state.progress.stationary(grad, self.grad_tol)
+            pin, grown = pins.grown(view, tables, state.pin, self.tol, self.grad_tol)
             boost = state.boost
             if self.raise_last and progress.grad is not None and progress.grad <= self.grad_tol:
                 missing = largest(c.gap for chunks in results.values() for c in chunks if c.gap is not None)
@@ -296,7 +296,7 @@ class Stages(Method[StagedState]):
                                                    self.tol)  # fmt: skip
         empty = all(shape[0] == 0 for shape in shapes.values())  # nothing to find: the stage is over
         progress, stationary = progress.stationary(gradient_norm(view, gradient, notes, NO_GRADIENT), self.grad_tol)
-        pin, writes = pins.grown(view, tables, state.pin, stationary, self.tol, self.grad_tol)
+        pin, writes = pins.grown(view, tables, state.pin, self.tol, self.grad_tol)
         tables = tables.then(writes)
         boost = state.boost
         if stationary and given and not empty:
