@@ -110,7 +110,8 @@ def evidence(problem: Problem, tables: TablesView, level: Sequence[str]) -> Evid
             continue
         seen += int(flags.reshape(flags.shape[0], -1)[:, 0].sum())
         norms = row_norms(est).double()
-        sq, top = sq + float(norms.square().sum()), max(top, float(norms.max()))
+        top = max(top, float(norms.amax()))
+        sq += float(norms.square_().sum())
     return Evidence(seen / rows if rows else 1.0, math.sqrt(sq), top)
 
 
