@@ -8,7 +8,7 @@ $(PY):
 	$(PY) -m pip install -q $(TORCH)
 
 .PHONY: demo quickstart test test-fast lint convergence docs bench bench-smoke bench-dist
-demo: $(PY)  # the main job: the toy-car comparison, quick preset (4.4 minutes on 2 idle CPU cores: README)
+demo: $(PY)  # the main job: the toy-car comparison, quick preset (4.4 to 8 minutes on 2 idle CPU cores: README)
 	$(PY) -m pip install -q -e ".[examples]"
 	$(PY) -m examples.toy_car --preset quick --out toy_car_results
 
