@@ -7,7 +7,8 @@ fixtures were written by lexalm at the commit before format 3 (c8237b0) with
     cd <a checkout of c8237b0> && PYTHONPATH=. python <repository>/tests/data/format2.py <repository>/tests/data
 
 ``tests/test_records.py`` loads them into this lexalm and continues the same way: the numbers must be equal, bit for
-bit. Only the public API of both versions is used here.
+bit, until the pin's rule changed (23ba5d2; the test says where), close after. Only the public API of both versions
+is used here.
 """
 
 from __future__ import annotations
