@@ -33,6 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from practical_problems import CASES, Case, case
 from practical_runs import LOOPS, OBJECTIVE_TOL, ORACLE_PENALTY, SHIFT_TOL, TOL, Run, loop, targets, train, truths
 
+from lexalm import Ladder
+
 DEFAULT_LOOPS = [*LOOPS, "adam+idx"]
 LETTER = {"feasible": "F", "infeasible": "I", "not settled": "?", "unknown": "-"}
 TARGETS = {
@@ -53,8 +55,9 @@ def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
     torch.set_num_threads(1)
     loops = [loop(name) for name in args.loops]
-    cache = _Cache(args.oracle_cache, args.oracle_penalty)
-    print(f"method: {args.method}; seeds {args.seeds}; loops {', '.join(args.loops)}\n")
+    cache, ladder = _Cache(args.oracle_cache, args.oracle_penalty), _ladder(args)
+    shown = f" ({ladder!r})" if ladder is not None else ""
+    print(f"method: {args.method}{shown}; seeds {args.seeds}; loops {', '.join(args.loops)}\n")
     _exact_table([case(name) for name in args.problems])
     print(_HEADER)
     start, runs = time.perf_counter(), []
@@ -63,7 +66,8 @@ def main(argv: list[str] | None = None) -> None:
         for lp in loops:
             for seed in args.seeds:
                 oracle = cache.get(c, lp, seed, args.outer, args.inner)
-                run = oracle if args.method == "oracle" else train(c, args.method, lp, seed, args.outer, args.inner)
+                run = oracle if args.method == "oracle" else train(c, args.method, lp, seed, args.outer, args.inner,
+                                                                   ladder=ladder)  # fmt: skip
                 runs.append((c, run, oracle))
                 print(_row(c, run, oracle), flush=True)
     cache.save()
@@ -86,7 +90,27 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--oracle-penalty", type=float, default=ORACLE_PENALTY, help="the oracle's constant penalty")
     ap.add_argument("--oracle-cache", default=None, help="a JSON file keeping the oracle's runs between invocations")
     ap.add_argument("--json", default=None, help="write every run's figures to this JSON file")
+    ap.add_argument("--ladder", nargs="+", default=None, metavar="KEY=VALUE",
+                    help="the default's inexact regime lexalm.Ladder with these settings (e.g. growth=1)")  # fmt: skip
     return ap
+
+
+def _ladder(args: argparse.Namespace) -> Ladder | None:
+    """The ``--ladder`` settings' :class:`lexalm.Ladder` (None: the default's own)."""
+    if args.ladder is None:
+        return None
+    if args.method != "default":
+        sys.exit("--ladder sets the default method's inexact regime: use it with --method default")
+    kw = {}
+    for item in args.ladder:
+        key, sep, value = item.partition("=")
+        if not sep:
+            sys.exit(f"--ladder takes KEY=VALUE, got {item!r}")
+        kw[key] = int(value) if value.isdigit() and key in {"window", "probes", "hold", "hold_max"} else float(value)
+    try:
+        return Ladder(**kw)
+    except (TypeError, ValueError) as err:
+        sys.exit(f"--ladder: {err}")
 
 
 class _Cache:

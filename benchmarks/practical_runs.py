@@ -29,7 +29,17 @@ import torch
 from practical_problems import Case, Residuals
 from torch import Tensor
 
-from lexalm import IALM, ConstraintBlock, HierarchicalALM, ScheduleWarning, UnstableStepWarning, cones, schedules
+from lexalm import (
+    IALM,
+    ConstraintBlock,
+    HierarchicalALM,
+    Ladder,
+    ScheduleWarning,
+    ShiftAware,
+    UnstableStepWarning,
+    cones,
+    schedules,
+)
 
 ORACLE_PENALTY = 100.0
 """The oracle's penalty, every block, every outer iteration."""
@@ -96,10 +106,10 @@ class Radii:
 
 
 def build(
-    case: Case, method: str, opt: torch.optim.Optimizer, penalty: float = ORACLE_PENALTY
+    case: Case, method: str, opt: torch.optim.Optimizer, penalty: float = ORACLE_PENALTY, ladder: Ladder | None = None
 ) -> tuple[HierarchicalALM, Radii]:
     """The ALM of ``method`` (``default``, ``ialm``, ``oracle``) over ``opt``, and the oracle's radii (none else);
-    ``penalty``: the oracle's."""
+    ``penalty``: the oracle's; ``ladder``: the default's inexact regime, if not its own."""
     if method not in ("default", "ialm", "oracle"):
         raise ValueError(f"unknown method {method!r}: default, ialm or oracle")
     levels, sets = case.levels, {}
@@ -114,7 +124,8 @@ def build(
                               penalty=schedules.Constant(penalty) if method == "oracle" else None)
               for k, lv in enumerate(levels) for n, c, m in lv]  # fmt: skip
     if method == "default":
-        return HierarchicalALM(opt, blocks), Radii({})
+        kw = {} if ladder is None else {"method": ShiftAware(inexact=ladder)}
+        return HierarchicalALM(opt, blocks, **kw), Radii({})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScheduleWarning)  # the oracle's equal constant penalties: every level feasible
         return HierarchicalALM(opt, blocks, method=IALM()), Radii(sets)
@@ -155,14 +166,15 @@ def train(
     outer: int | None = None,
     inner: int | None = None,
     penalty: float = ORACLE_PENALTY,
+    ladder: Ladder | None = None,
 ) -> Run:
     """Train ``case`` with ``method`` under loop ``lp`` and measure it (see the module's docstring; ``penalty``: the
-    oracle's)."""
+    oracle's; ``ladder``: the default's inexact regime, if not its own)."""
     outer, inner = outer or case.outer, inner or case.inner
     run, start = Run(case.name, method, lp.name, seed, outer, inner), time.perf_counter()
     torch.manual_seed(seed)
     model = case.model()
-    alm, radii = build(case, method, optimizer(case, lp, model), penalty)
+    alm, radii = build(case, method, optimizer(case, lp, model), penalty, ladder)
     steps = max(1, inner // LBFGS_ITERATIONS) if lp.optimizer == "lbfgs" else inner
     cosine = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts
     low = float(f"{rate(case, lp) / 10:.6g}")  # a tenth of the rate, as written (3e-4, not 3e-3 / 10)

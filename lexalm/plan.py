@@ -104,10 +104,13 @@ class Now:
     checks_scale: bool = False  # the tolerance is the default and the residuals' scale is not checked yet
     probe: Any = None  # what the method's probe measured since the last update
 
-    def in_force(self, state: Any, i: int, settled: Settled | None) -> dict[str, float]:
+    def in_force(
+        self, state: Any, i: int, settled: Settled | None, outer: OuterState | None = None
+    ) -> dict[str, float]:
         """The method's penalties at outer iteration ``i`` with ``state`` (``settled``'s schedules where it settles
-        now)."""
-        view = self.view if settled is None else replace(self.view, settled=settled)
+        now; the method sees ``outer``, the outer state at ``i``, where it is not the view's)."""
+        view = self.view if outer is None else replace(self.view, outer=outer)
+        view = view if settled is None else replace(view, settled=settled)
         return self.method.in_force(view, state, self.view.problem.penalties_at(i, view.schedules()))
 
     def parse(self, residuals: Mapping[str, Residual], require_all: bool = True) -> dict[str, Rows]:
@@ -200,7 +203,7 @@ def update(now: Now, chunks: Chunks) -> Plan:
     probe = method.conclude(view, now.state, now.probe, now.sync)
     after = replace(view, tables=tables.preview(writes), outer=outer, settled=view.settled or settled, probe=probe)
     advance = method.advance(after, now.state, results, now.gradient)
-    penalties = now.in_force(advance.state, outer.iteration, settled)
+    penalties = now.in_force(advance.state, outer.iteration, settled, outer)
     warn(settled)  # before the writes: an error changes nothing
     return Plan(now.version, shapes=dict(chunks.shapes), settled=settled, writes=(*writes, *advance.writes),
                 outer=outer, method=advance.state, penalties=penalties, inner=True, notes=advance.notes)  # fmt: skip
@@ -222,7 +225,7 @@ def load(now: Now, state_dict: Mapping[str, Any]) -> Plan:
     writes = [Write.load("multipliers", n, c) for n, c in checked.items()]
     outer = load_outer(state, i, problem.blocks, len(problem.levels), tables.shapes(), view.device)
     method_state, more = _checked_method(now, state, outer, settled, checked)
-    penalties = now.in_force(method_state, i, settled)
+    penalties = now.in_force(method_state, i, settled, outer)
     check_optimizer_groups(now.optimizer, state["optimizer"])  # what torch's load would refuse, before it
     warn(settled)  # before the writes: an error changes nothing
     return Plan(now.version, optimizer=state["optimizer"], settled=settled, writes=(*writes, *more), outer=outer,

@@ -38,6 +38,47 @@ def test_a_block_s_penalty_makes_up_for_its_reduction(reduction, cap, floor):
     assert (alm.penalty("cap"), alm.penalty("floor")) == (pytest.approx(cap), pytest.approx(floor))
 
 
+def _three_levels(growth: float) -> tuple[torch.Tensor, HierarchicalALM]:
+    x = torch.zeros(8, requires_grad=True)
+    blocks = [ConstraintBlock("top", cones.Nonpositive(), priority=0, shape=(8,)),
+              ConstraintBlock("mid", cones.Nonpositive(), priority=1, shape=(2,)),
+              ConstraintBlock("low", cones.Nonnegative(), priority=2, shape=(1,))]  # fmt: skip
+    return x, HierarchicalALM(torch.optim.Adam([x], lr=0.01), blocks, method=ShiftAware(inexact=Ladder(growth=growth)))
+
+
+def _updates(x: torch.Tensor, alm: HierarchicalALM, n: int) -> None:
+    for _ in range(n):  # (no Lagrangian: no probe, so no level is certified or held)
+        alm.update_multipliers({"top": x.detach(), "mid": x.detach()[:2], "low": x.detach()[:1] - 1})
+
+
+@pytest.mark.parametrize("growth", [1.0, 0.5])
+def test_a_growing_ladder_raises_each_level_by_the_iterations_to_the_levels_below_it(growth):
+    """Level k of N at outer iteration i: 30 * 10^-k * (1 + i)^(growth (N - 1 - k)); after 3 updates of 3 levels with
+    growth 1, the top 30 * 16 = 480, the middle 3 * 4 = 12, the lowest 0.3 as at the start: a row's weight over a row
+    above shrinks as 1 / (10 (1 + i)^growth), never inverting."""
+    x, alm = _three_levels(growth)
+    assert [alm.penalty(n) for n in ("top", "mid", "low")] == pytest.approx([30.0, 3.0, 0.3])
+    _updates(x, alm, 3)
+    want = [30.0 * 4 ** (2 * growth), 3.0 * 4**growth, 0.3]
+    assert [alm.penalty(n) for n in ("top", "mid", "low")] == pytest.approx(want)
+    assert repr(alm.method.inexact) == f"Ladder(penalty=30, ratio=10, growth={growth:g})"
+
+
+def test_a_ladder_without_growth_keeps_its_penalties_and_its_earlier_settings():
+    """growth=0 (the default): the same penalties at every update, and the settings of state dicts written before the
+    option (no "growth" key), so that they still load."""
+    x, alm = _three_levels(0.0)
+    _updates(x, alm, 3)
+    assert [alm.penalty(n) for n in ("top", "mid", "low")] == pytest.approx([30.0, 3.0, 0.3])
+    assert "growth" not in Ladder().settings() and Ladder(growth=1).settings()["growth"] == 1.0
+    state = alm.state_dict()
+    y, fresh = _three_levels(0.0)
+    fresh.load_state_dict(state)
+    _, grown = _three_levels(1.0)
+    with pytest.raises(ValueError, match="ran with other settings.*growth"):
+        grown.load_state_dict(state)
+
+
 def _capfloor(reduction: str, outer: int = 12, steps: int = 100, dtype: torch.dtype = torch.float64):
     """x in R^8 under Adam: x <= 0 (priority 0) over sum(x) >= 4 (priority 1), objective ||x - 1||^2 / 16: the answer
     x = 0, the floor's least violation 4."""
@@ -119,7 +160,7 @@ def test_no_probe_is_taken_without_gradients():
 
 def test_bad_ladder_settings_name_what_is_wrong():
     for kw, what in (({"ratio": 0.5}, "ratio"), ({"hold": 5, "hold_max": 3}, "hold_max"), ({"ema": 1.5}, "ema"),
-                     ({"eta": -1.0}, "eta")):  # fmt: skip
+                     ({"eta": -1.0}, "eta"), ({"growth": -1.0}, "growth"), ({"growth": math.inf}, "growth")):  # fmt: skip
         with pytest.raises((ValueError, TypeError), match=what):
             Ladder(**kw)
     with pytest.raises(TypeError, match=r"inexact must be a lexalm\.Ladder"):

@@ -135,6 +135,10 @@ class Ladder(Method[LadderState]):
         margin: How much more than its frozen shift a shifted level may violate a row by.
         ema: The weight of a row's earlier estimate in its table's average.
         coverage: The part of a level's rows seen before its calm window counts.
+        growth: The ladder's ratio grows over outer iterations :math:`i`, :math:`\rho_k(i) = \rho_k
+            (1+i)^{g(N-1-k)}` for :math:`N` levels, the lowest's constant: the weight of a row over a row above tends
+            to 0 (the paper's Theorem 1), which holds the levels above more tightly under Adam but makes a fixed step
+            (SGD) unstable sooner. 0 (the default): a fixed ladder. Measured in ``docs/source/theory.rst``.
     """
 
     name = "Ladder"
@@ -145,7 +149,7 @@ class Ladder(Method[LadderState]):
     def __init__(
         self, *, penalty: float = 30.0, ratio: float = 10.0, window: int = 1, rtol: float = 0.05,
         floor: float = 10.0, eta: float = 0.1, probes: int = 2, hold: int = 3, hold_max: int = 9,
-        quiet: float = 10.0, margin: float = 0.04, ema: float = 0.5, coverage: float = 0.9,
+        quiet: float = 10.0, margin: float = 0.04, ema: float = 0.5, coverage: float = 0.9, growth: float = 0.0,
     ) -> None:  # fmt: skip
         self.penalty, self.ratio = positive_finite(penalty, "penalty"), positive_finite(ratio, "ratio")
         self.window, self.probe_count = bounded_int(window, "window", 1), bounded_int(probes, "probes", 1)
@@ -157,14 +161,16 @@ class Ladder(Method[LadderState]):
                                                                               ("eta", eta)))  # fmt: skip
         self.quiet, self.margin = positive_finite(quiet, "quiet"), positive_finite(margin, "margin")
         self.ema, self.coverage = _fraction(ema, "ema"), _fraction(coverage, "coverage")
+        self.growth = positive_finite(growth, "growth") if growth != 0 else 0.0
 
     def settings(self) -> dict[str, Any]:
         keys = ("penalty", "ratio", "window", "rtol", "floor", "eta", "probe_count", "hold", "hold_max", "quiet",
-                "margin", "ema", "coverage")  # fmt: skip
-        return {k: getattr(self, k) for k in keys}
+                "margin", "ema", "coverage", *(("growth",) if self.growth else ()))  # fmt: skip
+        return {k: getattr(self, k) for k in keys}  # (growth only where set: earlier state dicts load)
 
     def __repr__(self) -> str:
-        return f"Ladder(penalty={self.penalty:g}, ratio={self.ratio:g})"
+        growth = f", growth={self.growth:g}" if self.growth else ""
+        return f"Ladder(penalty={self.penalty:g}, ratio={self.ratio:g}{growth})"
 
     # ------------------------------------------------------------------ the Lagrangian
     def initial(self, problem: Problem) -> LadderState:
@@ -175,18 +181,20 @@ class Ladder(Method[LadderState]):
         block's reduction (the penalty divided by what one of its rows weighs per unit penalty under it,
         :func:`lexalm.weights.row_weight`); while a level is held, the levels above it have the top rung's
         :math:`\\rho_0` (feasible constraints catching up the lag its push gave them: never above the top level's
-        weight, so the weights never invert)."""
+        weight, so the weights never invert), each times :math:`(1+i)^{g(N-1-\\text{rung})}` (``growth``)."""
         problem, u = view.problem, unit(view)
         rows = {n: _rows(view, n) for n in problem.blocks}
         reference = max(1, *rows.values())
         held = next((k for k, s in enumerate(state.levels) if s.phase == "hold"), -1)
-        out = {}
+        out, grow, last = {}, 1.0 + view.outer.iteration, len(problem.levels) - 1
         for n in penalties:
             k = problem.level_of[n]
             level_rows = max(1, sum(rows[m] for m in problem.levels[k]))
             per_unit = row_weight(problem.blocks[n], 1.0, max(rows[n], 1), reference)
             rung = 0 if k < held else k  # the levels above a held one catch up at the top rung
-            out[n] = self.penalty * self.ratio**-rung * u / (level_rows * per_unit)
+            out[n] = (
+                self.penalty * self.ratio**-rung * grow ** (self.growth * (last - rung)) * u / (level_rows * per_unit)
+            )
         return out
 
     def term(self, view: View, state: LadderState, name: str, rows: Rows) -> Tensor:
@@ -234,8 +242,9 @@ class Ladder(Method[LadderState]):
         if not params or not open_:  # (past the first calls: nothing more to read)
             done = before is not None and calls >= PROBES
             return before.complete(len(view.problem.levels), sync, limit) if done else before  # type: ignore[union-attr]
-        pushes = [self._pushes(view, state, rows[n], n, params, limit) for j in live if j < max(open_)
-                  for n in view.problem.levels[j] if _live(rows.get(n))] if calls < PROBES else []  # fmt: skip
+        above = [n for j in live if j < max(open_) for n in view.problem.levels[j] if _live(rows.get(n))]
+        sets = {n: self._set(view, state, n, rows[n]) for n in above} if calls < PROBES else {}
+        pushes = [_pushes(view, rows[n], n, cone, params, limit) for n, cone in sets.items()]
         seed = view.outer.iteration * PROBES + calls if calls < PROBES else 2**32 + view.outer.iteration * MORE + calls
         pulls, samples = {}, {}
         for k in open_:
@@ -257,21 +266,6 @@ class Ladder(Method[LadderState]):
             return probe
         limit = max(1, min(COLUMNS, BUDGET // max(1, probe.columns.shape[0])))  # type: ignore[union-attr]
         return probe.complete(len(view.problem.levels), sync, limit)
-
-    def _pushes(
-        self, view: View, state: LadderState, rows: Rows, name: str, params: list[Tensor], limit: int
-    ) -> Pushes:
-        """The pushes of a block's strongest rows (:func:`~lexalm.methods.certificate.row_columns`), keyed by the
-        block's place among the blocks and the row's number."""
-        problem = view.problem
-        lam = view.tables.gather("multipliers", name, rows).to(rows.values.dtype)
-        force = F.penalized_displacement(rows.values.detach(), lam, view.penalties.tensors[name],
-                                         self._set(view, state, name, rows))  # fmt: skip
-        columns, strength, at = row_columns(rows.values, force, params, limit)
-        keys = _keys(view, name, rows)[at]
-        m = strength.numel()
-        free = isinstance(problem.blocks[name].cone, cones.Zero)
-        return Pushes(columns, torch.full((m,), problem.level_of[name]), torch.full((m,), free), strength, keys)
 
     def _pull(self, view: View, state: LadderState, rows: Mapping[str, Rows], k: int, seed: int | None) -> Tensor:
         r""":math:`\sum_r w_r\langle d_r, c_r\rangle` over level ``k``'s rows (:math:`d` detached, each row's sign
@@ -412,6 +406,20 @@ class Ladder(Method[LadderState]):
         phase += f"; levels {frozen} shifted by their frozen least violations" if frozen else ""
         freezes = tuple(Freeze(k, i, why) for k, i, why in state.freezes)
         return MethodInfo(phase, held[0] if held else None, "inexact", freezes, self.name)
+
+
+def _pushes(view: View, rows: Rows, name: str, cone: ConvexSet, params: list[Tensor], limit: int) -> Pushes:
+    """The pushes of a block's strongest rows under its set in force ``cone``
+    (:func:`~lexalm.methods.certificate.row_columns`), keyed by the block's place among the blocks and the row's
+    number."""
+    problem = view.problem
+    lam = view.tables.gather("multipliers", name, rows).to(rows.values.dtype)
+    force = F.penalized_displacement(rows.values.detach(), lam, view.penalties.tensors[name], cone)
+    columns, strength, at = row_columns(rows.values, force, params, limit)
+    keys = _keys(view, name, rows)[at]
+    m = strength.numel()
+    free = isinstance(problem.blocks[name].cone, cones.Zero)
+    return Pushes(columns, torch.full((m,), problem.level_of[name]), torch.full((m,), free), strength, keys)
 
 
 def _rows(view: View, name: str) -> int:
