@@ -72,10 +72,10 @@ def test_a_ladder_without_growth_keeps_its_penalties_and_its_earlier_settings():
     assert [alm.penalty(n) for n in ("top", "mid", "low")] == pytest.approx([30.0, 3.0, 0.3])
     assert "growth" not in Ladder().settings() and Ladder(growth=1).settings()["growth"] == 1.0
     state = alm.state_dict()
-    y, fresh = _three_levels(0.0)
+    _, fresh = _three_levels(0.0)
     fresh.load_state_dict(state)
     _, grown = _three_levels(1.0)
-    with pytest.raises(ValueError, match="ran with other settings.*growth"):
+    with pytest.raises(ValueError, match=r"ran with other settings.*growth"):
         grown.load_state_dict(state)
 
 
@@ -160,7 +160,8 @@ def test_no_probe_is_taken_without_gradients():
 
 def test_bad_ladder_settings_name_what_is_wrong():
     for kw, what in (({"ratio": 0.5}, "ratio"), ({"hold": 5, "hold_max": 3}, "hold_max"), ({"ema": 1.5}, "ema"),
-                     ({"eta": -1.0}, "eta"), ({"growth": -1.0}, "growth"), ({"growth": math.inf}, "growth")):  # fmt: skip
+                     ({"eta": -1.0}, "eta"), ({"growth": -1.0}, "growth"),
+                     ({"growth": math.inf}, "growth")):  # fmt: skip
         with pytest.raises((ValueError, TypeError), match=what):
             Ladder(**kw)
     with pytest.raises(TypeError, match=r"inexact must be a lexalm\.Ladder"):

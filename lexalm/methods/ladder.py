@@ -125,7 +125,8 @@ class Ladder(Method[LadderState]):
             often in ``benchmarks/practical.py`` (8 against 7 of 36 runs, ``--loops adam sgd-lo lbfgs32 adam+idx
             --seeds 0``), and took the toy car's steering away (off road in 27% of its 13 s rollouts against 0%,
             ``python -m examples.toy_car --seed 0 --methods lexalm`` and its ``lanes``); both measured with this
-            default set to 100 here, as neither command takes the default's settings.
+            default set to 100 here (``benchmarks/practical.py --ladder penalty=100`` now sets it; the toy car's
+            command does not).
         window, rtol, floor: The calm window: ``window`` norms within ``max(rtol * mean, tol)``, the mean above
             ``floor * tol``.
         eta, probes: The stationarity test: :math:`\kappa\le` ``eta`` at the last ``probes`` probes.
