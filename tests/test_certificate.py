@@ -117,3 +117,40 @@ def test_cone_fit_returns_the_residual_orthogonal_to_its_active_columns():
 
     residual, active = cone_fit(torch.tensor([3.0, 4.0]), [torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 1.0])])
     assert residual.tolist() == pytest.approx([0.0, 4.0]) and active.tolist() == [[-1.0], [0.0]]
+
+
+def _probe(pulls: list[torch.Tensor], noises: list[torch.Tensor], m: int, share: float):
+    """A probe of one level (no level above) over calls each given ``m`` of its rows (a ``share`` of them), with
+    each call's mean pull and Hutchinson vector."""
+    from lexalm.methods.certificate import Probe, Sample
+
+    probe = Probe()
+    for g, u in zip(pulls, noises, strict=True):
+        probe = probe.add({0: (g, float(u.square().sum()))}, [], g.numel(), 8, {0: Sample(g, u, m, share)})
+    return probe.complete(1)
+
+
+def test_one_minibatch_s_violated_row_is_no_evidence_of_stationarity():
+    """A level violated on one row, given in one of 16 minibatches of 100 of its 2,000 rows: the variance estimate
+    is that call's pull, so the debiased ratio was sqrt(f / T) = sqrt(0.05 / 16) = 0.056 however the row pulls,
+    below eta = 0.1, and a feasible box under SGD was certified infeasible and shifted (benchmarks/practical.py,
+    logistic-fair, sgd-lo, seed 0, at update 22). Now it is not read (LARGE); the same row in every call (a level
+    pulled one way) reads 1, and 16 calls of 100 random rows each (the spread over many calls) are read."""
+    from lexalm.methods.certificate import LARGE, sampling_variance
+
+    g = torch.tensor([0.3, -0.4, 0.0], dtype=torch.float64) / 100  # one row's pull in the mean over 100 rows
+    zero = torch.zeros(3, dtype=torch.float64)
+    one = _probe([g] + [zero] * 15, [g] + [zero] * 15, 100, 0.05)
+    assert float(one.kappas[0]) == LARGE
+    assert sampling_variance(one.samples[0], torch.zeros(3, 0, dtype=torch.float64), 16).calls < 2
+    every = _probe([g] * 16, [g] * 16, 100, 0.05)
+    assert float(every.kappas[0]) == pytest.approx(1.0)
+    gen = torch.Generator().manual_seed(2)
+    v = torch.randn(2000, 3, generator=gen, dtype=torch.float64)
+    v -= v.mean(0)  # the level's pull over all its rows: 0
+    idx = [torch.randperm(2000, generator=gen)[:100] for _ in range(16)]
+    signs = [torch.randint(0, 2, (100,), generator=gen).double() * 2 - 1 for _ in range(16)]
+    flat = _probe([v[i].mean(0) for i in idx], [(s[:, None] * v[i]).sum(0) / 100 for i, s in zip(idx, signs)],
+                  100, 0.05)  # fmt: skip
+    assert sampling_variance(flat.samples[0], torch.zeros(3, 0, dtype=torch.float64), 16).calls > 4
+    assert float(flat.kappas[0]) < 1.0

@@ -34,7 +34,11 @@ variance outside the cone's active columns (the noise the fit cannot absorb), es
 (:math:`\frac{1-m/N}{m-1}(m\lVert Q J^\top(\varepsilon\odot d)\rVert^2-\lVert QJ^\top d\rVert^2)`, unbiased for
 a uniform sample without replacement) and from the spread of the calls' pulls (free of any sampling assumption:
 near 0 when every call gives the same rows), and the smaller taken (:func:`sampling_variance`). A Lagrangian given
-all the level's rows has none: full-batch figures are unchanged.
+all the level's rows has none: full-batch figures are unchanged. A variance estimated from one call's rows is no
+evidence: where the calls' spread is carried by fewer than :data:`EFFECTIVE` calls (a level violated on a row or two,
+seen in one minibatch: the estimate then equals the whole pull, by construction, and the ratio reads
+:math:`\sqrt{f/T}` — 0.056 at 100 of 2,000 rows and 16 calls — whether the level is stationary or not), the ratio
+is not read (:data:`LARGE`: no stationarity shown).
 
 These are pure functions of tensors; :class:`~lexalm.methods.ladder.Ladder` computes the vectors in the Lagrangian
 (where the residuals have their graph) and keeps the ratios.
@@ -56,6 +60,7 @@ if TYPE_CHECKING:
 __all__ = [
     "BUDGET",
     "COLUMNS",
+    "EFFECTIVE",
     "LARGE",
     "Probe",
     "Pushes",
@@ -72,6 +77,7 @@ __all__ = [
 LARGE = 1e9  # the ratio of a level with no displacement at all (satisfied exactly: nothing to certify)
 COLUMNS = 128  # the most rows above whose pushes a probe keeps (the strongest)
 BUDGET = 2**24  # the most floats the kept pushes take (fewer columns for a model of many parameters)
+EFFECTIVE = 2.0  # the fewest calls a sampling variance taken away must be spread over (Variance.calls)
 
 
 class Pushes(NamedTuple):
@@ -170,12 +176,14 @@ class Probe:
             calls = probe.counts[k]
             residual, active = cone_fit(probe.pulls[k][0] / calls, probe.columns[:, above], probe.free[above])  # type: ignore[index]
             squares[i] = residual.square().sum()
-            variances[i] = sampling_variance(self.samples.get(k, ()), active, calls).least
+            variance = sampling_variance(self.samples.get(k, ()), active, calls)
+            variances[i] = variance.least if variance.calls >= EFFECTIVE or not variance.least else math.nan
         if sync is not None:
             variances = sync.mean_(variances) / sync.world
         out = torch.full((count,), math.nan, dtype=torch.float64)
-        for i, k in enumerate(levels):
-            out[k] = _kappa(float(squares[i] - variances[i]), probe.pulls[k][1] / probe.counts[k])
+        for i, k in enumerate(levels):  # (NaN: one call's variance taken away, no evidence)
+            residual = float(squares[i] - variances[i])
+            out[k] = LARGE if math.isnan(residual) else _kappa(residual, probe.pulls[k][1] / probe.counts[k])
         return replace(probe, kappas=out)
 
     def _pooled(self, sync: Sync, limit: int) -> Probe:
@@ -276,10 +284,13 @@ def nnls_residual(
 
 
 class Variance(NamedTuple):
-    """The two estimates of a mean pull's sampling variance (:func:`sampling_variance`); :attr:`least` is used."""
+    r"""The two estimates of a mean pull's sampling variance (:func:`sampling_variance`); :attr:`least` is used.
+    ``calls``: how many calls the spread is carried by, :math:`(\sum_i e_i)^2/\sum_i e_i^2` of the calls' squared
+    deviations :math:`e_i` from their mean (``inf`` where they do not deviate): 1 where one call holds it all."""
 
     rows: float
     spread: float
+    calls: float = math.inf
 
     @property
     def least(self) -> float:
@@ -308,8 +319,8 @@ def sampling_variance(samples: Sequence[Sample], active: Tensor, calls: int) -> 
         >>> rows = torch.eye(3, dtype=torch.float64)  # rows 0 and 1 of 3, then rows 1 and 2, each of pull e_r / 2
         >>> a = Sample((rows[0] + rows[1]) / 2, (rows[0] - rows[1]) / 2, 2, 2 / 3)
         >>> b = Sample((rows[1] + rows[2]) / 2, (rows[1] + rows[2]) / 2, 2, 2 / 3)
-        >>> [round(v, 6) for v in sampling_variance([a, b], rows[:, :0], 2)]  # the truth: 1/12
-        [0.083333, 0.125]
+        >>> [round(v, 6) for v in sampling_variance([a, b], rows[:, :0], 2)]  # the truth: 1/12; two calls alike
+        [0.083333, 0.125, 2.0]
     """
     if not samples:
         return Variance(0.0, 0.0)
@@ -323,11 +334,11 @@ def sampling_variance(samples: Sequence[Sample], active: Tensor, calls: int) -> 
 
     rows = sum(math.inf if s.rows < 2 else (1 - s.share) / (s.rows - 1) * (s.rows * outside(s.noise) - outside(s.pull))
                for s in samples) / calls**2  # fmt: skip
-    spread = math.inf
-    if len(samples) == calls > 1:
-        mean = sum(s.pull for s in samples) / calls
-        spread = sum(outside(s.pull - mean) for s in samples) / (calls * (calls - 1))
-    return Variance(rows, spread)
+    mean = sum(s.pull for s in samples) / len(samples)
+    deviations = [outside(s.pull - mean) for s in samples]
+    spread = sum(deviations) / (calls * (calls - 1)) if len(samples) == calls > 1 else math.inf
+    square = sum(e * e for e in deviations)
+    return Variance(rows, spread, sum(deviations) ** 2 / square if square > 0 else math.inf)
 
 
 def ratio(g: Tensor, noise_sq: float, columns: Sequence[Tensor] | Tensor, free: Tensor | None = None) -> float:
