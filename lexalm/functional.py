@@ -182,12 +182,8 @@ def shift_estimate(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSe
 
 
 class MultiplierStep(NamedTuple):
-    r"""An outer update's two per-row results (:func:`multiplier_step`).
-
-    Attributes:
-        multipliers: :math:`\lambda^{+}`, :func:`multiplier_update`'s.
-        shift: :math:`c - P_{\mathcal K}(z)`, :func:`shift_estimate`'s.
-    """
+    r"""An outer update's two per-row results (:func:`multiplier_step`): ``multipliers``, :math:`\lambda^{+}`
+    (:func:`multiplier_update`'s), and ``shift``, :math:`c - P_{\mathcal K}(z)` (:func:`shift_estimate`'s)."""
 
     multipliers: Tensor
     shift: Tensor
