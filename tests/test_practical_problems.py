@@ -192,3 +192,22 @@ def test_the_benchmark_s_adam_loops_are_tests_practical_train(name, anneal):
     assert run.objective == objective
     assert run.shift == reports[-1].levels[-1].shift_norm
     assert run.statuses == [lv.status for lv in reports[-1].levels]
+
+
+def test_the_default_s_ladder_settings_reach_its_inexact_regime():
+    """benchmarks/practical.py --ladder: the default's ALM runs the Ladder given (its penalties grown by hand: the
+    two-level problem's top level 30 * (1 + 2) after two updates), and without one the default's own."""
+    from lexalm import Ladder
+
+    c = pp.case("two-level")
+    model = c.model()
+    alm, _ = pr.build(c, "default", torch.optim.Adam(model.parameters(), lr=1e-2), ladder=Ladder(growth=1))
+    assert alm.method.inexact.growth == 1.0
+    plain, _ = pr.build(c, "default", torch.optim.Adam(model.parameters(), lr=1e-2))
+    assert plain.method.inexact.growth == 0.0
+    run = pr.train(c, "default", pr.loop("adam"), 0, outer=2, inner=5, ladder=Ladder(growth=1))
+    assert run.diverged is None
+    top = c.levels[0][0][0]
+    for _ in range(2):
+        alm.update_multipliers({n: v.detach() for n, v in c.full(model)[1].items()})
+    assert alm.penalty(top) == pytest.approx(30.0 * 3)
