@@ -16,7 +16,16 @@ from .block import ConstraintBlock
 from .cones import Cone
 from .residuals import Rows, table_shape
 
-__all__ = ["Checked", "MultiplierTable"]
+__all__ = ["Checked", "MultiplierTable", "put_rows"]
+
+
+def put_rows(table: Tensor, index: Tensor, rows: Tensor) -> Tensor:
+    """``table[index] = rows`` in place (``index`` in range and distinct), returned: a scatter where each row is one
+    value (on CPU 2-3x faster than ``index_copy_`` at 320,000 rows, ``benchmarks/test_outer_update.py``), else
+    ``index_copy_`` (faster where a row has several values). The same values either way: a copy."""
+    if table.ndim == 1:
+        return table.scatter_(0, index, rows)
+    return table.index_copy_(0, index, rows)
 
 
 class Checked(NamedTuple):
@@ -100,7 +109,7 @@ class MultiplierTable:
         if index is None:
             self._values = new.to(dtype=self.block.dtype, copy=True).reshape(self._values.shape)
         else:
-            self._values.index_copy_(0, index, new.to(self._values.dtype))
+            put_rows(self._values, index, new.to(self._values.dtype))
 
     def clear(self) -> None:
         """Back to the state of a new table: zeros of the declared shape, or nothing if none was declared."""

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from .block import ConstraintBlock
-from .multipliers import Checked, MultiplierTable
+from .multipliers import Checked, MultiplierTable, put_rows
 from .residuals import Rows, table_shape
 
 __all__ = ["Tables", "TablesView", "Write", "check_fit", "memory"]
@@ -152,7 +152,7 @@ def _written(
     assert values is not None and w.values is not None, f"block {w.name!r}: write to a table that is not allocated"
     if w.index is None:
         return shape, w.values.to(dtype=block.dtype, copy=True).reshape(values.shape)
-    return shape, values.index_copy(0, w.index, w.values.to(values.dtype))
+    return shape, put_rows(values.clone(), w.index, w.values.to(values.dtype))
 
 
 class Tables:

@@ -251,3 +251,50 @@ def test_an_inner_loop_shorter_than_the_probes_is_still_read():
     _, alm = _capfloor("mean", outer=40, steps=2, dtype=torch.float32)
     assert [k for k, _, _ in alm.method_state.ladder.freezes][:1] == [1]
     assert alm.report().levels[1].status == "infeasible"
+
+
+@pytest.mark.parametrize("row", [(), (3,)], ids=["scalar rows", "rows of 3"])
+def test_a_level_s_evidence_after_an_update_is_that_of_the_tables_it_writes(row):
+    """The Ladder reads a level's evidence (rows seen, its estimates' 2-norm and largest row norm) after an update
+    from the tables as they stand and the update's chunks, without copying the tables: the same figures, to the bit,
+    as those of the tables written row by row here (a first update, rows by index in parts, every row by a
+    permutation, a dense chunk, and none)."""
+    from lexalm.chunks import ChunkResult
+    from lexalm.methods.ladder import evidence
+    from lexalm.problem import Problem
+    from lexalm.report import RowStats
+    from lexalm.tables import Tables, Write
+
+    n, g = 50, torch.Generator().manual_seed(0)
+    blocks = [ConstraintBlock(b, cones.Zero()) for b in ("a", "b")]  # (no shape=: no table before a first update)
+    kinds = ("multipliers", "estimates", "seen")
+    problem, tables = Problem(blocks), Tables({b.name: b for b in blocks}, torch.device("cpu"), kinds)
+    est, seen = {b: torch.zeros(n, *row) for b in "ab"}, {b: torch.zeros(n, *row) for b in "ab"}  # the truth
+    allocated = False
+    parts = [torch.randperm(n, generator=g)[:20], None, torch.randperm(n, generator=g)]
+    for step, updates in enumerate([{"a": [parts[0]]}, {"a": [torch.arange(30, 40), torch.arange(5)], "b": [None]},
+                                    {"a": [parts[2]], "b": [parts[0]]}, {}]):  # fmt: skip
+        given = {}
+        for b, indices in updates.items():
+            given[b] = []
+            for index in indices:
+                values = torch.randn(n if index is None else index.numel(), *row, generator=g)
+                at = slice(None) if index is None else index
+                est[b][at], seen[b][at] = values, 1.0
+                stats = RowStats.of(values, values)
+                given[b].append(ChunkResult(index, values, stats, estimate=values))
+        shapes = [Write.allocate("multipliers", b, (n, *row)) for b in "ab"]  # (as the update's view knows them)
+        found = evidence(problem, tables.preview(shapes), ("a", "b"), given)
+        if not given and not allocated:
+            assert found.coverage == 0.0
+        norms = torch.cat([(est[b] if not row else est[b].norm(dim=1)).abs().double() for b in "ab"])
+        want_seen = sum(int(seen[b].reshape(n, -1)[:, 0].sum()) for b in "ab")
+        assert found.coverage == want_seen / (2 * n), step
+        assert found.top == float(norms.amax()), step
+        assert found.norm == math.sqrt(sum(float(norms[k * n : (k + 1) * n].square().sum()) for k in range(2))), step
+        writes = [w for b, chunks in given.items() for c in chunks
+                  for w in (Write.allocate("estimates", b, (n, *row)), Write.rows("estimates", b, c.index, c.estimate),
+                            Write.allocate("seen", b, (n, *row)),
+                            Write.rows("seen", b, c.index, torch.ones_like(c.estimate)))]  # fmt: skip
+        tables.apply([*shapes, *writes])
+        allocated = allocated or bool(writes)

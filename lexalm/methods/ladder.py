@@ -59,7 +59,7 @@ from .._checks import bounded_int, positive_finite
 from ..chunks import ChunkResult
 from ..cones import ConvexSet, Enlarged, row_norms
 from ..method import Advance, Method, View
-from ..multipliers import Checked
+from ..multipliers import Checked, put_rows
 from ..problem import Problem
 from ..report import Freeze, MethodInfo, RowStats
 from ..residuals import Rows
@@ -97,22 +97,51 @@ class Evidence:
         return self.coverage >= 1.0 and self.top <= bound
 
 
-def evidence(problem: Problem, tables: TablesView, level: Sequence[str]) -> Evidence:
-    """A level's :class:`Evidence` from its ``estimates`` and ``seen`` tables (a level of no rows: all seen, 0)."""
+def evidence(
+    problem: Problem, tables: TablesView, level: Sequence[str], given: Mapping[str, Sequence[ChunkResult]] | None = None
+) -> Evidence:
+    """A level's :class:`Evidence` from its ``estimates`` and ``seen`` tables (a level of no rows: all seen, 0), as
+    they would be with ``given``'s estimates written and their rows seen: read from the tables as they stand, none
+    copied (the same figures as those of the tables written)."""
     rows = seen = 0
     sq = top = 0.0
     for n in level:
         shape = tables.shape(n)
         count = 0 if shape is None else table_rows(problem.blocks[n], shape)
         rows += count
-        flags, est = tables.values("seen", n), tables.values("estimates", n)
-        if not count or flags is None or est is None:
+        chunks = [c for c in (given or {}).get(n, ()) if c.estimate is not None]
+        read = _written_norms(tables, n, count, chunks) if count else None
+        if read is None:
             continue
-        seen += int(flags.reshape(flags.shape[0], -1)[:, 0].sum())
-        norms = row_norms(est).double()
+        norms, flags = read
+        seen += flags
         top = max(top, float(norms.amax()))
         sq += float(norms.square_().sum())
     return Evidence(seen / rows if rows else 1.0, math.sqrt(sq), top)
+
+
+def _written_norms(
+    tables: TablesView, name: str, count: int, chunks: Sequence[ChunkResult]
+) -> tuple[Tensor, int] | None:
+    """A block's estimates' row norms (float64, in table order) and how many of its rows were seen, after ``chunks``
+    (of distinct rows, as an update's are) are written; ``None``: no estimate at all."""
+    est, flags = tables.values("estimates", name), tables.values("seen", name)
+    column = None if flags is None else flags.reshape(count, -1)[:, 0]
+    if not chunks:
+        return None if est is None or column is None else (row_norms(est).double(), int(column.sum()))
+    whole = sum(count if c.index is None else c.index.numel() for c in chunks) == count  # (every row written)
+    device = chunks[0].multipliers.device
+    norms = torch.zeros(count, dtype=torch.float64, device=device) if whole or est is None else row_norms(est).double()
+    seen = count if whole else 0 if column is None else int(column.sum())
+    for c in chunks:
+        new = row_norms(c.estimate).double()  # type: ignore[arg-type]
+        if c.index is None:
+            norms = new
+            continue
+        if not whole:
+            seen += c.index.numel() if column is None else int((column.index_select(0, c.index) == 0).sum())
+        put_rows(norms, c.index, new)
+    return norms, seen
 
 
 class Ladder(Method[LadderState]):
@@ -307,8 +336,8 @@ class Ladder(Method[LadderState]):
                             Write.rows("estimates", n, c.index, c.estimate),
                             Write.allocate("seen", n, view.tables.shape(n)),  # type: ignore[arg-type]
                             Write.rows("seen", n, c.index, torch.ones_like(c.estimate)))]  # fmt: skip
-        tables = view.tables.then(writes)
-        found = [evidence(problem, tables, level) for level in problem.levels]
+        tables = view.tables.then(writes)  # (read only where a level is frozen)
+        found = [evidence(problem, view.tables, level, results) for level in problem.levels]
         levels = [self._observed(state.level(k), found[k], view.probe, k) for k in range(len(problem.levels))]
         held = next((k for k, s in enumerate(levels) if s.phase == "hold"), None)
         if held is not None:
