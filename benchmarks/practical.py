@@ -7,15 +7,15 @@ classes of issue 33's items 1, 2, 4, 5 and 6) under every loop of ``practical_ru
 AdamW, SGD with momentum at two rates, float32 LBFGS; ``NAME+idx``: outer updates over rows by index), one row per
 problem, loop and seed: the largest row violation of each satisfiable level above the lowest infeasible one (target
 <= 1e-3), that level's violation norm and the method's shift estimate against the exact least violation (within 10%;
-whether the report's interval holds it), the objective against the exact one and against the oracle's on the same
-seed and loop (within 2%), the final statuses, the first update from 10 on with a wrong definite status, and the
-largest multiplier per level, and whether an ``UnstableStepWarning`` came (a run that diverged should have had one
-first, one that did not none); then how many runs meet each target, of the runs it applies to. The oracle
-(``--method oracle``) is the same loop and budget with a plain ALM (``method=IALM()``, every penalty
-``schedules.Constant(100)``) on the shifted, feasible problem (each infeasible level's sets ``cones.Enlarged`` by
-the exact per-row shifts); the other methods run it too on each seed and loop (``--oracle-cache FILE`` keeps its
-runs between invocations). The exact answers are cvxpy's, level by level. One torch thread; 1-15 s a run (the MLP
-problems' 6000 steps are the slowest).
+where updates give rows by index, the report of every row's residuals; whether the report's interval holds it), the
+objective against the exact one and against the oracle's on the same seed and loop (within 2%), the final statuses,
+the first update from 10 on with a wrong definite status, and the largest multiplier per level, and whether an
+``UnstableStepWarning`` came (a run that diverged should have had one first, one that did not none); then how many
+runs meet each target, of the runs it applies to. The oracle (``--method oracle``) is the same loop and budget with a
+plain ALM (``method=IALM()``, every penalty ``schedules.Constant(100)``) on the shifted, feasible problem (each
+infeasible level's sets ``cones.Enlarged`` by the exact per-row shifts); the other methods run it too on each seed
+and loop (``--oracle-cache FILE`` keeps its runs between invocations). The exact answers are cvxpy's, level by level.
+One torch thread; 1-15 s a run (the MLP problems' 6000 steps are the slowest).
 """
 
 from __future__ import annotations

@@ -195,7 +195,7 @@ def train(
                 raise FloatingPointError(f"the parameters are not finite after outer update {len(reports)}")
     except (ValueError, RuntimeError, FloatingPointError) as err:
         run.diverged = f"at outer update {len(reports) + 1}: {str(err).splitlines()[0][:100]}"
-    _measure(run, case, alm, model, reports)
+    _measure(run, case, alm, model, reports, lp.indexed or case.update_index is not None, radii)
     run.seconds = time.perf_counter() - start
     return run
 
@@ -249,7 +249,11 @@ def _update(case: Case, lp: Loop, model: torch.nn.Module, g: torch.Generator) ->
     return out
 
 
-def _measure(run: Run, case: Case, alm: HierarchicalALM, model: torch.nn.Module, reports: list) -> None:
+def _measure(
+    run: Run, case: Case, alm: HierarchicalALM, model: torch.nn.Module, reports: list, indexed: bool, radii: Radii
+) -> None:
+    """The run's figures; where the updates gave rows by index, its shift estimate is that of every row (the report
+    of the full residuals: the last update's covers only the rows it gave, a quarter or fewer)."""
     exact, low = case.exact, case.exact.lowest_infeasible
     with torch.no_grad():
         objective, residuals = case.full(model)
@@ -262,6 +266,9 @@ def _measure(run: Run, case: Case, alm: HierarchicalALM, model: torch.nn.Module,
     if not reports:
         return
     level = reports[-1].levels[low]
+    if indexed and run.diverged is None:
+        with torch.no_grad():
+            level = alm.report(radii.fit(case.full(model)[1])).levels[low]
     run.shift, run.interval = level.shift_norm, (level.shift_limit, level.shift_limit_error)
     run.statuses = [lv.status for lv in reports[-1].levels]
     truth = truths(case, run.method)

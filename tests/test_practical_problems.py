@@ -211,3 +211,20 @@ def test_the_default_s_ladder_settings_reach_its_inexact_regime():
     for _ in range(2):
         alm.update_multipliers({n: v.detach() for n, v in c.full(model)[1].items()})
     assert alm.penalty(top) == pytest.approx(30.0 * 3)
+
+
+def test_an_indexed_run_s_shift_estimate_covers_every_row(monkeypatch):
+    """Where outer updates give a few rows by index, the run's shift estimate is the level's over all its rows: the
+    paper's method's Chiche-Gilbert estimate c - max(c - lambda / gamma, 0) of the 8 floor rows, by hand from the
+    final multipliers and iterate (it was the last update's rows' only: none of the floor's here, so 0)."""
+    torch.set_num_threads(1)
+    built, build = [], pr.build
+    monkeypatch.setattr(pr, "build", lambda *a, **kw: built.append(build(*a, **kw)) or built[-1])
+    case = pp.case("indexed-cap-floor")
+    run = pr.train(case, "ialm", pr.loop("adam"), 0, outer=3, inner=20)
+    alm = built[0][0]
+    x = alm.param_groups[0]["params"][0].detach()
+    c = x[case.data["floor_rows"]] - case.data["b"]
+    lam, gamma = alm.multipliers("floor"), alm.penalty("floor")
+    by_hand = float((c - (c - lam / gamma).clamp(min=0)).norm())
+    assert run.shift == pytest.approx(by_hand, rel=1e-5)
