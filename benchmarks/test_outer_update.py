@@ -32,7 +32,8 @@ def lexalm_update(default: bool = False):
 
 
 def bare_update():
-    """Validation (finite, index range, duplicates) and the update, inline, without staging."""
+    """Validation (finite, index range, duplicates) and the update, inline, without staging; the rows written by
+    ``scatter_``, as lexalm writes one-value rows (2-3 x faster than ``index_copy_`` here)."""
     lam_acc, lam_ped = torch.zeros(N), torch.zeros(N // 16)
     acc, ped = residuals()
     idx_acc, idx_ped = torch.arange(N), torch.arange(N // 16)
@@ -45,7 +46,7 @@ def bare_update():
         assert int(torch.bincount(idx, minlength=lam.shape[0]).amax()) <= 1
         old = lam[idx]
         z = c - old / gamma
-        lam.index_copy_(0, idx, -gamma * z.clamp(min=0))
+        lam.scatter_(0, idx, -gamma * z.clamp(min=0))
 
     def update():
         one(lam_acc, acc, idx_acc, g_acc)
