@@ -87,6 +87,9 @@ class TrainConfig:
     # block A's rows: "all" (every dataset row, the paper's problem) or "not_visible" (only the rows without a
     # visible pedestrian: a diagnostic, A neither pulls nor weighs on the rows B constrains; examples/toy_car/lanes.py)
     acc_rows: AccRows = "all"
+    # lexalm only: the default's inexact regime lexalm.Ladder with these settings, "KEY=VALUE,..." (e.g. "growth=1";
+    # "": the default's own); the checkpoint records it with the rest
+    ladder: str = ""
 
     def __post_init__(self) -> None:
         for name, kind in get_type_hints(TrainConfig).items():
@@ -97,9 +100,35 @@ class TrainConfig:
         for name, value in {**counts, **{f"hidden[{k}]": h for k, h in enumerate(self.hidden)}}.items():
             if value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value}")
+        ladder_settings(self.ladder)
         if not self.lr > 0 or not self.weight_decay >= 0 or not 0 < self.inner_lr_final <= 1:
             raise ValueError(f"need lr > 0, weight_decay >= 0, 0 < inner_lr_final <= 1; got {self.lr}, "
                              f"{self.weight_decay}, {self.inner_lr_final}")  # fmt: skip
+
+
+def ladder_settings(text: str) -> dict[str, int | float]:
+    """``TrainConfig.ladder``'s ``KEY=VALUE,...`` as :class:`lexalm.Ladder`'s keyword arguments (an integer value an
+    int, another a float), checked by building one.
+
+    Raises:
+        ValueError: a pair that is not ``KEY=VALUE``, or what ``Ladder`` refuses (an unknown key, a value out of range).
+    """
+    from lexalm import Ladder
+
+    kw: dict[str, int | float] = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        try:
+            kw[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ValueError(f"ladder takes KEY=VALUE pairs separated by commas (e.g. growth=1), got {item!r}")
+    try:
+        Ladder(**kw)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"ladder: {err}") from None
+    return kw
 
 
 @dataclass(frozen=True)

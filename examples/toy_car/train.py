@@ -28,9 +28,9 @@ from tensordict import TensorDict
 from torch import nn
 from tqdm.auto import tqdm
 
-from lexalm import IALM, ConstraintBlock, HierarchicalALM, StagedALM, cones, schedules
+from lexalm import IALM, ConstraintBlock, HierarchicalALM, Ladder, ShiftAware, StagedALM, cones, schedules
 
-from .config import AccRows, Config
+from .config import AccRows, Config, ladder_settings
 from .constraints import braking_residual, total_acc_residual
 from .dataset import load_or_generate, replay_buffer
 from .env import OBS_DIM
@@ -185,7 +185,10 @@ def make_alm(method: str, data: Data, cfg: Config, optimizer: torch.optim.Optimi
     StagedALM for ``schedule="staged"``), ``lexalm`` a HierarchicalALM with the defaults."""
     blocks = make_blocks(method, data, cfg)
     if method == "lexalm":
-        return HierarchicalALM(optimizer, blocks)
+        if not cfg.train.ladder:
+            return HierarchicalALM(optimizer, blocks)
+        ladder = Ladder(**ladder_settings(cfg.train.ladder))
+        return HierarchicalALM(optimizer, blocks, method=ShiftAware(inexact=ladder))
     if method == "hierarchical" and cfg.train.schedule == "staged":
         return StagedALM(optimizer, blocks, **STAGED)
     return HierarchicalALM(optimizer, blocks, method=IALM(), check_schedules=method != "flat")

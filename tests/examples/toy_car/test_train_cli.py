@@ -302,3 +302,21 @@ def test_the_cli_warns_before_a_bf16_run_on_such_a_cpu(monkeypatch, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         cli.main(["--preset", "tiny", "--out", str(tmp_path)])  # fp32: no warning
+
+
+def test_the_ladder_setting_reaches_lexalm_s_inexact_regime(tmp_path):
+    """``--set ladder=growth=1``: lexalm's default runs ``Ladder(growth=1)``, so after 2 outer iterations the top
+    level's penalty is (1 + 2)^1 = 3 times the fixed ladder's and the lowest's the same (by hand); a setting Ladder
+    refuses is an error naming it, never another setting."""
+    from examples.toy_car.__main__ import override
+
+    data = Data.build(load_or_generate(TINY, tmp_path / "ds", TINY.demos, seed=0))
+    grown = dataclasses.replace(TINY, train=override(TINY.train, ["ladder=growth=1"]))
+    _, fixed, _ = train("lexalm", data, TINY, seed=0, progress=False)
+    _, alm, _ = train("lexalm", data, grown, seed=0, progress=False)
+    assert alm.outer_iteration == fixed.outer_iteration == 2
+    assert alm.penalty("pedestrian") == pytest.approx(3 * fixed.penalty("pedestrian"), rel=1e-12)
+    assert alm.penalty("total_acc") == pytest.approx(fixed.penalty("total_acc"), rel=1e-12)
+    for bad, named in (("grwth=1", "grwth"), ("growth", "KEY=VALUE"), ("hold=0", "hold")):
+        with pytest.raises(SystemExit, match=named):
+            override(TINY.train, [f"ladder={bad}"])
