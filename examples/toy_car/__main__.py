@@ -208,6 +208,9 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = dataclasses.replace(
         cfg, train=override(cfg.train, args.set + ([f"precision={args.precision}"] if args.precision else []))
     )
+    if cfg.train.ladder and "lexalm" not in args.methods:  # (it would change nothing, and be recorded)
+        raise SystemExit(f"--set ladder={cfg.train.ladder}: it sets lexalm's default method, which --methods "
+                         f"{' '.join(args.methods)} does not run")  # fmt: skip
     if cfg.train.precision == "bf16" and (why := slow_bf16(args.device)) is not None:
         warnings.warn(why, RuntimeWarning, stacklevel=1)
     out: Path = args.out

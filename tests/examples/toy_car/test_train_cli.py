@@ -320,3 +320,5 @@ def test_the_ladder_setting_reaches_lexalm_s_inexact_regime(tmp_path):
     for bad, named in (("grwth=1", "grwth"), ("growth", "KEY=VALUE"), ("hold=0", "hold")):
         with pytest.raises(SystemExit, match=named):
             override(TINY.train, [f"ladder={bad}"])
+    with pytest.raises(SystemExit, match="does not run"):  # a setting of no method run: refused, not recorded
+        main(["--preset", "tiny", "--methods", "hierarchical", "--set", "ladder=growth=1", "--out", str(tmp_path)])
