@@ -228,3 +228,16 @@ def test_an_indexed_run_s_shift_estimate_covers_every_row(monkeypatch):
     lam, gamma = alm.multipliers("floor"), alm.penalty("floor")
     by_hand = float((c - (c - lam / gamma).clamp(min=0)).norm())
     assert run.shift == pytest.approx(by_hand, rel=1e-5)
+
+
+def test_a_shifted_level_s_interval_holds_its_exact_shift_on_the_two_level_problem():
+    """The floor x0 >= 1 under the cap x0 <= 0 (two-level), Adam, 30 x 200: the default certifies the floor, freezes
+    its shift a little low (its estimates' average lags) and reaches the exact violation 1 on the enlarged set; the
+    report's interval of the largest row shift holds the exact 1 (it read 0.9934 +- 0.0066 before its error took in
+    how far the level's largest row violation is from the frozen shift: 0.9934 +- 0.0132 now) and the status is
+    "infeasible"."""
+    torch.set_num_threads(1)
+    run = pr.train(pp.case("two-level"), "default", pr.loop("adam"), 0)
+    limit, error = run.interval
+    assert abs(limit - 1.0) <= error and limit - error > 1e-3, run.interval
+    assert run.statuses == ["feasible", "infeasible"]

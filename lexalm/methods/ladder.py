@@ -34,7 +34,9 @@ update's numbers, decides too late or wrongly. Here every level is an ALM constr
   misses, its own multipliers start again and the levels above keep theirs.
 
 Statuses: a shifted level "infeasible" (its largest frozen row shift above tol beyond its uncertainty: how far its
-estimate still moved at the end of its hold, and what its enlarged set still misses); another level "feasible" once
+estimate still moved at the end of its hold, what its enlarged set still misses, and, once the levels above are
+quiet and the last update gave all its rows, how far its largest row violation is from that shift: on the enlarged
+set the violation is then a second estimate of it, and a frozen average lags); another level "feasible" once
 every row was seen and its estimates and the last update's violation are within ``quiet`` tol, else "not settled".
 Nothing here is proved beyond the ALM's convergence on the feasible problem once every infeasible level is shifted by
 its exact shift; the thresholds and the hold are the prototype study's
@@ -407,21 +409,24 @@ class Ladder(Method[LadderState]):
         """A shifted level by its frozen shift; another by its tables and the last update's figures."""
         problem, outer, tol = view.problem, view.outer, view.feasibility_tol
         out: list[Decision] = []
+        found_all = [evidence(problem, view.tables, level) for level in problem.levels]
         for k, level in enumerate(problem.levels):
             if outer.iteration == 0 or not outer.given(level):
                 out.append(decide((), tol))
                 continue
-            s, found = state.level(k), evidence(problem, view.tables, level)
+            s, found = state.level(k), found_all[k]
             figures = [outer.figures[n].floats() for n in level]
             violation = max(f.violation_max for f in figures)
-            if s.shifted:
-                top = largest_shift(view.tables, level)
-                shift = Limit(top, s.spread + found.top)  # (and what its enlarged set still misses now)
+            whole = all(outer.figures[n].rows == _rows(view, n) for n in level)
+            if s.shifted:  # its frozen shift, give or take what it still moved, what its enlarged set still misses
+                top = largest_shift(view.tables, level)  # and how far its violation is from it (a second estimate
+                settled = whole and all(f.quiet(self.quiet * tol) for f in found_all[:k])  # once those above are)
+                off = abs(violation - top) if settled else 0.0
+                shift = Limit(top, s.spread + found.top + off)
                 status: Status = "infeasible" if shift.lower > tol else "feasible" if shift.upper <= tol else (
                     "not settled")  # fmt: skip
                 out.append((status, shift, shift))
                 continue
-            whole = all(outer.figures[n].rows == _rows(view, n) for n in level)
             bound = self.quiet * tol
             feasible = found.quiet(bound) and (violation <= bound or not whole)
             error = bound if feasible else math.inf  # (read within quiet * tol, or no estimate)
