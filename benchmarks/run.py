@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-BASELINES = {"hand", "bare", "plain", "fp32", "dense", "unchecked"}
+BASELINES = {"hand", "bare", "plain", "fp32", "dense", "unchecked", "index_copy_"}
 TARGETS = {
     "tiny step": "lexalm overhead above hand <= 1/5 of Cooper's",
     "toy-car MLP step": "lexalm <= 1.03 x hand",

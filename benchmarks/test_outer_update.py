@@ -93,3 +93,17 @@ def test_chunked_update(benchmark, impl):
     rows = {"dense": None, "chunked, 1e6-row table": 10**6, "chunked, 1e7-row table": 10**7}[impl]
     benchmark.group = "1e6 rows: one dense update, or 1000 chunks of 1000"
     benchmark.pedantic(chunked_update(rows), rounds=3 if rows else 10, iterations=1)
+
+
+# ---------------------------------------------------------------- a table's rows written: index_copy_ or scatter_
+@pytest.mark.parametrize("impl", ["index_copy_", "scatter_"])
+def test_row_write(benchmark, impl):
+    """320,000 one-value rows of a table written in a random order: the two ways of ``lexalm.multipliers.put_rows``."""
+    g = torch.Generator().manual_seed(0)
+    table, rows, index = torch.zeros(N), torch.randn(N, generator=g), torch.randperm(N, generator=g)
+    write = {
+        "index_copy_": lambda: table.index_copy_(0, index, rows),
+        "scatter_": lambda: table.scatter_(0, index, rows),
+    }
+    benchmark.group = "320k one-value rows written"
+    benchmark(write[impl])

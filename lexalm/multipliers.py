@@ -21,7 +21,7 @@ __all__ = ["Checked", "MultiplierTable", "put_rows"]
 
 def put_rows(table: Tensor, index: Tensor, rows: Tensor) -> Tensor:
     """``table[index] = rows`` in place (``index`` in range and distinct), returned: a scatter where each row is one
-    value (on CPU 2-3x faster than ``index_copy_`` at 320,000 rows, ``benchmarks/test_outer_update.py``), else
+    value (about 3x faster than ``index_copy_`` at 320,000 rows on CPU: ``benchmarks/README.md``), else
     ``index_copy_`` (faster where a row has several values). The same values either way: a copy."""
     if table.ndim == 1:
         return table.scatter_(0, index, rows)

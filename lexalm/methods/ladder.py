@@ -418,9 +418,11 @@ class Ladder(Method[LadderState]):
             figures = [outer.figures[n].floats() for n in level]
             violation = max(f.violation_max for f in figures)
             whole = all(outer.figures[n].rows == _rows(view, n) for n in level)
-            if s.shifted:  # its frozen shift, give or take what it still moved, what its enlarged set still misses
-                top = largest_shift(view.tables, level)  # and how far its violation is from it (a second estimate
-                settled = whole and all(f.quiet(self.quiet * tol) for f in found_all[:k])  # once those above are)
+            if s.shifted:
+                # its frozen shift, give or take how far it still moved, what its enlarged set still misses and, once
+                # the levels above are quiet, how far its violation (then a second estimate of it) is from it
+                top = largest_shift(view.tables, level)
+                settled = whole and all(f.quiet(self.quiet * tol) for f in found_all[:k])
                 off = abs(violation - top) if settled else 0.0
                 shift = Limit(top, s.spread + found.top + off)
                 status: Status = "infeasible" if shift.lower > tol else "feasible" if shift.upper <= tol else (
