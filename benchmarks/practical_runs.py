@@ -268,7 +268,7 @@ def _measure(
     level = reports[-1].levels[low]
     if indexed and run.diverged is None:
         with torch.no_grad():
-            level = alm.report(radii.fit(case.full(model)[1])).levels[low]
+            level = alm.report(radii.fit(dict(residuals))).levels[low]
     run.shift, run.interval = level.shift_norm, (level.shift_limit, level.shift_limit_error)
     run.statuses = [lv.status for lv in reports[-1].levels]
     truth = truths(case, run.method)

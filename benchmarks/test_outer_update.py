@@ -33,7 +33,7 @@ def lexalm_update(default: bool = False):
 
 def bare_update():
     """Validation (finite, index range, duplicates) and the update, inline, without staging; the rows written by
-    ``scatter_``, as lexalm writes one-value rows (2-3 x faster than ``index_copy_`` here)."""
+    ``scatter_``, as lexalm writes one-value rows (about 3 x faster than ``index_copy_``: test_row_write)."""
     lam_acc, lam_ped = torch.zeros(N), torch.zeros(N // 16)
     acc, ped = residuals()
     idx_acc, idx_ped = torch.arange(N), torch.arange(N // 16)
