@@ -106,11 +106,18 @@ def _ladder(args: argparse.Namespace) -> Ladder | None:
         key, sep, value = item.partition("=")
         if not sep:
             sys.exit(f"--ladder takes KEY=VALUE, got {item!r}")
-        kw[key] = int(value) if value.isdigit() and key in {"window", "probes", "hold", "hold_max"} else float(value)
+        kw[key] = _setting(key, value)
     try:
         return Ladder(**kw)
     except (TypeError, ValueError) as err:
         sys.exit(f"--ladder: {err}")
+
+
+def _setting(key: str, value: str) -> bool | int | float:
+    """A ``--ladder`` value: ``true`` or ``false`` a bool, a count an int, another a float."""
+    if value.lower() in ("true", "false"):
+        return value.lower() == "true"
+    return int(value) if value.isdigit() and key in {"window", "probes", "hold", "hold_max"} else float(value)
 
 
 class _Cache:

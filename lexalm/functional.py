@@ -40,6 +40,7 @@ __all__ = [
     "distance_term",
     "multiplier_step",
     "multiplier_update",
+    "multipliers_from_shift",
     "penalized_displacement",
     "penalty_term",
     "row_norms",
@@ -179,6 +180,21 @@ def shift_estimate(c: Tensor, lam: Tensor, gamma: float | Tensor, cone: ConvexSe
         [1.0, 0.0]
     """
     return c - cone.project(c - lam / gamma)
+
+
+def multipliers_from_shift(lam: Tensor, shift: Tensor, gamma: float | Tensor) -> Tensor:
+    r"""The multipliers an outer update gives, from the shift estimate it reads: :math:`\lambda^{+} = \lambda -
+    \gamma\hat s` (:func:`shift_estimate`'s identity, :math:`\hat s = -(\lambda^{+}-\lambda)/\gamma`). Given an
+    average of a row's estimates, the multipliers of that average.
+
+    Example:
+        >>> import torch
+        >>> from lexalm import cones, functional as F
+        >>> c, lam = torch.tensor([1.0, -2.0]), torch.tensor([-1.0, 0.0])
+        >>> F.multipliers_from_shift(lam, F.shift_estimate(c, lam, 2.0, cones.Nonpositive()), 2.0).tolist()
+        [-3.0, 0.0]
+    """
+    return lam - gamma * shift
 
 
 class MultiplierStep(NamedTuple):

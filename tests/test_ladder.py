@@ -123,6 +123,82 @@ def test_a_floor_over_a_cap_is_certified_held_and_shifted_away():
     assert report.levels[1].shift_norm == pytest.approx(4.0, rel=0.1)
 
 
+def _capfloor_across_the_freeze(seed: int, given: int, restart: bool) -> tuple[float, float, list[float], float]:
+    """x in R^8, objective mean (x - y)^2 / 2 with y in [0.5, 1.5], x <= 0 (priority 0) over x >= b > 0 (priority 1) on
+    every row (x* = 0, the floor's least violation ||b||); Adam, 30 x 100, each update given ``given`` random rows of
+    both by index. Returns how far the freeze moved the Lagrangian's gradient at the iterate and the constraints' part
+    of that gradient before it (both max abs), the cap's largest violation at each update from the freeze on, and
+    max(y)."""
+    g = torch.Generator().manual_seed(seed)
+    y, b = torch.rand(8, generator=g) + 0.5, torch.rand(8, generator=g) + 0.5
+    x = torch.zeros(8, requires_grad=True)
+    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.02), [
+        ConstraintBlock("cap", cones.Nonpositive(), priority=0, shape=(8,)),
+        ConstraintBlock("floor", cones.Nonnegative(), priority=1, shape=(8,))],
+        method=ShiftAware(inexact=Ladder(restart=restart)))  # fmt: skip
+
+    def gradient() -> torch.Tensor:
+        x.grad = None
+        alm.lagrangian(0.5 * (x - y).square().mean(), {"cap": x, "floor": x - b}).backward()
+        return x.grad.clone()  # type: ignore[union-attr]
+
+    moved = pull = math.nan
+    caps: list[float] = []
+    for _ in range(30):
+        for _ in range(100):
+            alm.zero_grad()
+            alm.lagrangian(0.5 * (x - y).square().mean(), {"cap": x, "floor": x - b}).backward()
+            alm.step()
+        before, shifted = gradient(), alm.method_state.ladder.levels[1].shifted
+        idx = torch.randperm(8, generator=g)[:given].sort().values
+        alm.update_multipliers({"cap": (x.detach()[idx], idx), "floor": ((x.detach() - b)[idx], idx)})
+        if not shifted and alm.method_state.ladder.levels[1].shifted:  # this update froze the floor
+            moved = float((gradient() - before).abs().max())
+            pull = float((before - (x.detach() - y) / 8).abs().max())
+        if alm.method_state.ladder.levels[1].shifted:
+            caps.append(float(x.detach().max()))
+    return moved, pull, caps, float(y.max())
+
+
+@pytest.mark.parametrize("seed, given", [(0, 8), (1, 8), (0, 4), (3, 4)])
+def test_a_warm_freeze_keeps_the_pull_the_hold_balanced(seed, given):
+    """Ladder(restart=False): at the freeze the floor's multipliers become those an update gives, lambda - gamma s, and
+    the cap keeps its own: the Lagrangian's gradient at the iterate moves by the margin's part of the floor's pull
+    only (measured 0.017-0.025 against a constraints' part of 0.15-0.17), and the cap the hold brought to x* stays
+    there (largest violation after the freeze 2e-5 to 2e-3)."""
+    moved, pull, caps, _ = _capfloor_across_the_freeze(seed, given, restart=False)
+    assert caps, "the floor was never frozen"
+    assert moved <= 0.2 * pull
+    assert max(caps) <= 1e-2
+
+
+@pytest.mark.parametrize("seed, given", [(0, 8), (0, 4)])
+def test_the_default_freeze_starts_the_multipliers_again(seed, given):
+    """The default (restart=True): both levels' multipliers start again at 0, so the gradient moves by the whole
+    constraints' part and the next inner loop solves the cap's term alone, x = y / (1 + 30) (a row weighs 1/8 in the
+    objective, 30/8 in the cap): the cap's largest violation right after the freeze is max(y) / 31."""
+    moved, pull, caps, top = _capfloor_across_the_freeze(seed, given, restart=True)
+    assert moved == pytest.approx(pull, rel=0.02)
+    assert caps[1] == pytest.approx(top / 31, rel=0.02)
+
+
+@pytest.mark.filterwarnings("ignore:ShiftAware.*no gradients")
+def test_a_warm_ladder_is_a_setting_of_its_own():
+    """restart=False is in the settings (a state dict of one refuses the other, naming it) and in the repr; the default
+    has no "restart" key, so earlier state dicts load; a value other than a bool is refused."""
+    assert "restart" not in Ladder().settings() and Ladder(restart=False).settings()["restart"] is False
+    assert repr(Ladder(restart=False)) == "Ladder(penalty=30, ratio=10, restart=False)"
+    x = torch.zeros(8, requires_grad=True)
+    warm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks("mean"),
+                           method=ShiftAware(inexact=Ladder(restart=False)))  # fmt: skip
+    warm.update_multipliers({"cap": x.detach(), "floor": (x.detach().sum() - 4).reshape(1)})
+    default = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks("mean"))
+    with pytest.raises(ValueError, match=r"ran with other settings.*restart"):
+        default.load_state_dict(warm.state_dict())
+    with pytest.raises(TypeError, match="restart must be True or False"):
+        Ladder(restart=0)  # type: ignore[arg-type]
+
+
 def test_the_certificate_reads_a_pushed_feasible_level_as_not_stationary():
     """At a point where the floor pushes the cap (x > 0): the cap's ratio is of order 1 (nothing above it balances
     its violation), the floor's near 0 (the cap's rows balance it), over the probes of four Lagrangians."""

@@ -213,6 +213,17 @@ def test_the_default_s_ladder_settings_reach_its_inexact_regime():
     assert alm.penalty(top) == pytest.approx(30.0 * 3)
 
 
+def test_a_ladder_setting_of_true_or_false_is_a_bool():
+    """benchmarks/practical.py --ladder restart=false: a bool (any case), a count an int, another number a float."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("practical_cli", Path(pr.__file__).with_name("practical.py"))
+    cli = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(cli)  # type: ignore[union-attr]
+    assert cli._setting("restart", "false") is False and cli._setting("restart", "TRUE") is True
+    assert cli._setting("hold", "3") == 3 and isinstance(cli._setting("growth", "1"), float)
+
+
 def test_an_indexed_run_s_shift_estimate_covers_every_row(monkeypatch):
     """Where outer updates give a few rows by index, the run's shift estimate is the level's over all its rows: the
     paper's method's Chiche-Gilbert estimate c - max(c - lambda / gamma, 0) of the 8 floor rows, by hand from the

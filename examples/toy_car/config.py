@@ -106,20 +106,25 @@ class TrainConfig:
                              f"{self.weight_decay}, {self.inner_lr_final}")  # fmt: skip
 
 
-def ladder_settings(text: str) -> dict[str, int | float]:
-    """``TrainConfig.ladder``'s ``KEY=VALUE,...`` as :class:`lexalm.Ladder`'s keyword arguments (an integer value an
-    int, another a float), checked by building one.
+def ladder_settings(text: str) -> dict[str, bool | int | float]:
+    """``TrainConfig.ladder``'s ``KEY=VALUE,...`` as :class:`lexalm.Ladder`'s keyword arguments (``true`` or ``false``
+    a bool, an integer value an int, another a float), checked by building one.
 
     Raises:
         ValueError: a pair that is not ``KEY=VALUE``, or what ``Ladder`` refuses (an unknown key, a value out of range).
     """
     from lexalm import Ladder
 
-    kw: dict[str, int | float] = {}
+    kw: dict[str, bool | int | float] = {}
+    flags = {"true": True, "false": False}
     for item in filter(None, text.split(",")):
         key, sep, value = item.partition("=")
         try:
-            kw[key.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+            word = value.strip().lower()
+            if word in flags:
+                kw[key.strip()] = flags[word]
+            else:
+                kw[key.strip()] = int(value) if word.lstrip("-").isdigit() else float(value)
         except ValueError:
             sep = ""
         if not sep:

@@ -28,10 +28,11 @@ update's numbers, decides too late or wrongly. Here every level is an ALM constr
   (its estimates within ``quiet`` tol, all rows seen), at most ``hold_max``; then its set becomes
   :math:`\operatorname{dist}(c_r,\mathcal K)\le(1+\text{margin})\lVert\hat s_r\rVert`
   (:class:`~lexalm.cones.Enlarged`), :math:`\hat s` its estimates, and its multipliers and those of the levels above
-  start again at 0: a fresh ALM on a feasible problem, whose multipliers stay bounded. One level is held at a time,
-  the highest certified first. A shifted level is certified again where its enlarged set still misses by more than
-  ``rtol`` of its shift (a hold cut short by ``hold_max`` reads the shift low): its shift then grows by what it
-  misses, its own multipliers start again and the levels above keep theirs.
+  start again at 0: a fresh ALM on a feasible problem, whose multipliers stay bounded (``restart=False`` keeps them
+  warm instead: the frozen level's become those an update would give it, the levels above keep theirs). One level is
+  held at a time, the highest certified first. A shifted level is certified again where its enlarged set still misses
+  by more than ``rtol`` of its shift (a hold cut short by ``hold_max`` reads the shift low): its shift then grows by
+  what it misses, its own multipliers start again and the levels above keep theirs.
 
 Statuses: a shifted level "infeasible" (its largest frozen row shift above tol beyond its uncertainty: how far its
 estimate still moved at the end of its hold, what its enlarged set still misses, and, once the levels above are
@@ -57,7 +58,7 @@ from torch import Tensor
 
 from .. import cones
 from .. import functional as F
-from .._checks import bounded_int, positive_finite
+from .._checks import bounded_int, flag, positive_finite
 from ..chunks import ChunkResult
 from ..cones import ConvexSet, Enlarged, row_norms
 from ..method import Advance, Method, View
@@ -171,6 +172,10 @@ class Ladder(Method[LadderState]):
             (1+i)^{g(N-1-k)}` for :math:`N` levels, the lowest's constant: the weight of a row over a row above tends
             to 0 (the paper's Theorem 1), which holds the levels above more tightly under Adam but makes a fixed step
             (SGD) unstable sooner. 0 (the default): a fixed ladder. Measured in ``docs/source/theory.rst``.
+        restart: At a freeze the frozen level's multipliers and, the first time, those above start again at 0 (the
+            default). ``False``: its own become those an update would give it and the levels above keep theirs (what
+            the hold gave them is kept; a shift read low is met by the levels above giving way instead of a second
+            certificate: ``docs/source/theory.rst``).
     """
 
     name = "Ladder"
@@ -182,6 +187,7 @@ class Ladder(Method[LadderState]):
         self, *, penalty: float = 30.0, ratio: float = 10.0, window: int = 1, rtol: float = 0.05,
         floor: float = 10.0, eta: float = 0.1, probes: int = 2, hold: int = 3, hold_max: int = 9,
         quiet: float = 10.0, margin: float = 0.04, ema: float = 0.5, coverage: float = 0.9, growth: float = 0.0,
+        restart: bool = True,
     ) -> None:  # fmt: skip
         self.penalty, self.ratio = positive_finite(penalty, "penalty"), positive_finite(ratio, "ratio")
         self.window, self.probe_count = bounded_int(window, "window", 1), bounded_int(probes, "probes", 1)
@@ -194,15 +200,17 @@ class Ladder(Method[LadderState]):
         self.quiet, self.margin = positive_finite(quiet, "quiet"), positive_finite(margin, "margin")
         self.ema, self.coverage = _fraction(ema, "ema"), _fraction(coverage, "coverage")
         self.growth = positive_finite(growth, "growth") if growth != 0 else 0.0
+        self.restart = flag(restart, "restart")
 
     def settings(self) -> dict[str, Any]:
         keys = ("penalty", "ratio", "window", "rtol", "floor", "eta", "probe_count", "hold", "hold_max", "quiet",
-                "margin", "ema", "coverage", *(("growth",) if self.growth else ()))  # fmt: skip
-        return {k: getattr(self, k) for k in keys}  # (growth only where set: earlier state dicts load)
+                "margin", "ema", "coverage", *("growth",) * bool(self.growth), *("restart",) * (not self.restart),
+                )  # fmt: skip
+        return {k: getattr(self, k) for k in keys}  # (growth and restart only where set: earlier state dicts load)
 
     def __repr__(self) -> str:
-        growth = f", growth={self.growth:g}" if self.growth else ""
-        return f"Ladder(penalty={self.penalty:g}, ratio={self.ratio:g}{growth})"
+        more = (f", growth={self.growth:g}" if self.growth else "") + ("" if self.restart else ", restart=False")
+        return f"Ladder(penalty={self.penalty:g}, ratio={self.ratio:g}{more})"
 
     # ------------------------------------------------------------------ the Lagrangian
     def initial(self, problem: Problem) -> LadderState:
@@ -381,22 +389,17 @@ class Ladder(Method[LadderState]):
     def _freeze(
         self, view: View, tables: TablesView, state: LadderState, levels: list[LevelState], k: int, writes: list[Write]
     ) -> Advance[LadderState]:
-        """Level ``k``'s estimates become its frozen shifts (a shifted level's are added to them); its multipliers and,
-        the first time, those above start again at 0, and so does its evidence (the other levels' averages follow
-        their rows from here)."""
+        """Level ``k``'s estimates become its frozen shifts (a shifted level's are added to them), the multipliers are
+        :func:`_restarted`'s, and its evidence starts again (the other levels' averages follow their rows from here)."""
         problem, more = view.problem, []
         for n in problem.levels[k]:
             est, before = tables.values("estimates", n), tables.values("shifts", n)
             if est is not None:  # (a shifted level's estimates are what its enlarged set still misses)
                 shift = est + before if levels[k].shifted and before is not None else est.clone()
                 more += [Write.allocate("shifts", n, tables.shape(n)), Write.rows("shifts", n, None, shift)]  # type: ignore[arg-type]
-        first = not levels[k].shifted  # (a refinement's push was only what its enlarged set missed)
-        for n, j in problem.level_of.items():
-            lam = tables.values("multipliers", n)
-            if lam is not None and (j == k or (j < k and first)):
-                more.append(Write.rows("multipliers", n, None, torch.zeros_like(lam)))
-            if j == k:  # its estimates now measure what its enlarged set misses: they start again
-                more += [Write.load("estimates", n, Checked(None, None)), Write.load("seen", n, Checked(None, None))]
+        more += _restarted(view, tables, k, not levels[k].shifted, self.restart)
+        for n in problem.levels[k]:  # its estimates now measure what its enlarged set misses: they start again
+            more += [Write.load("estimates", n, Checked(None, None)), Write.load("seen", n, Checked(None, None))]
         held = levels[k].norms
         spread = abs(held[-1] - held[-2]) if len(held) > 1 else 0.0  # how far it still moved at the end of the hold
         levels = [replace(s, norms=(), kappas=()) for s in levels]
@@ -443,6 +446,24 @@ class Ladder(Method[LadderState]):
         phase += f"; levels {frozen} shifted by their frozen least violations" if frozen else ""
         freezes = tuple(Freeze(k, i, why) for k, i, why in state.freezes)
         return MethodInfo(phase, held[0] if held else None, "inexact", freezes, self.name)
+
+
+def _restarted(view: View, tables: TablesView, k: int, first: bool, restart: bool) -> list[Write]:
+    r"""The multipliers a freeze of level ``k`` writes (``tables``: after the update's writes). ``restart``: its own
+    and, the ``first`` time (a refinement's push was only what its enlarged set missed), those above start again at 0.
+    Else its own become :math:`\lambda-\gamma\hat s` (:func:`~lexalm.functional.multipliers_from_shift`, its
+    estimates :math:`\hat s`) and the levels above keep theirs."""
+    out = []
+    for n, j in view.problem.level_of.items():
+        lam, est = tables.values("multipliers", n), tables.values("estimates", n)
+        if lam is None or j > k or (j < k and not (first and restart)):
+            continue
+        if restart:
+            out.append(Write.rows("multipliers", n, None, torch.zeros_like(lam)))
+        elif est is not None:
+            warm = F.multipliers_from_shift(lam, est, view.penalties.tensors[n]).to(lam.dtype)
+            out.append(Write.rows("multipliers", n, None, warm))
+    return out
 
 
 def _pushes(view: View, rows: Rows, name: str, cone: ConvexSet, params: list[Tensor], limit: int) -> Pushes:

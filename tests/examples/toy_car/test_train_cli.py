@@ -322,3 +322,15 @@ def test_the_ladder_setting_reaches_lexalm_s_inexact_regime(tmp_path):
             override(TINY.train, [f"ladder={bad}"])
     with pytest.raises(SystemExit, match="does not run"):  # a setting of no method run: refused, not recorded
         main(["--preset", "tiny", "--methods", "hierarchical", "--set", "ladder=growth=1", "--out", str(tmp_path)])
+
+
+def test_a_ladder_setting_of_true_or_false_is_a_bool():
+    """``--set ladder=restart=false``: Ladder's flag as a bool (any case), numbers as before; a word that is neither
+    is refused, as Ladder would refuse a number for the flag."""
+    from examples.toy_car.config import ladder_settings
+
+    assert ladder_settings("restart=false,growth=1") == {"restart": False, "growth": 1}
+    assert ladder_settings("restart=True") == {"restart": True}
+    for bad in ("restart=maybe", "restart=0"):
+        with pytest.raises(ValueError, match="ladder"):
+            ladder_settings(bad)
