@@ -79,12 +79,15 @@ def test_a_ladder_without_growth_keeps_its_penalties_and_its_earlier_settings():
         grown.load_state_dict(state)
 
 
-def _capfloor(reduction: str, outer: int = 12, steps: int = 100, dtype: torch.dtype = torch.float64):
+def _capfloor(
+    reduction: str, outer: int = 12, steps: int = 100, dtype: torch.dtype = torch.float64, restart: bool = True
+):
     """x in R^8 under Adam: x <= 0 (priority 0) over sum(x) >= 4 (priority 1), objective ||x - 1||^2 / 16: the answer
     x = 0, the floor's least violation 4."""
     torch.manual_seed(0)
     x = (torch.randn(8, dtype=dtype) * 0.1).requires_grad_(True)
-    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks(reduction, dtype=dtype))
+    method = ShiftAware(inexact=Ladder(restart=restart))
+    alm = HierarchicalALM(torch.optim.Adam([x], lr=0.01), _blocks(reduction, dtype=dtype), method=method)
     for _ in range(outer):
         for _ in range(steps):
             alm.zero_grad()
@@ -102,16 +105,18 @@ def test_the_iterates_do_not_depend_on_the_blocks_reductions():
         assert float((x - x_mean).abs().max()) <= 1e-9, reduction
 
 
-def test_a_floor_over_a_cap_is_certified_held_and_shifted_away():
+@pytest.mark.parametrize("restart", [True, False], ids=["restarted", "warm"])
+def test_a_floor_over_a_cap_is_certified_held_and_shifted_away(restart):
     """Float32 Adam, 30 x 100: the floor's violation is stationary given the cap (kappa small), the cap's is not (it
     is only pushed): the floor is certified, held and shifted, certified again where its enlarged set still misses (a
     hold cut short reads the shift low), and ends within 10% of its least violation 4; the cap is never read
-    infeasible and ends within 0.03 (4 = 8 x 0.5: what the floor asked of each row at
-    first)."""
+    infeasible and ends within 0.03 (4 = 8 x 0.5: what the floor asked of each row at first). Warm
+    (restart=False), the second shift also read low left the cap at 0.037 on every row, the floor's miss only its
+    share of what the ALM split: now the cap giving way certifies the floor again, and the cap ends at 0.021."""
     statuses = []
-    x, alm = _capfloor("mean", outer=30, dtype=torch.float32)
+    x, alm = _capfloor("mean", outer=30, dtype=torch.float32, restart=restart)
     for k in range(1, 31):
-        _, run = _capfloor("mean", outer=k, dtype=torch.float32) if k in (5, 10, 20) else (None, None)
+        _, run = _capfloor("mean", outer=k, dtype=torch.float32, restart=restart) if k in (5, 10, 20) else (None, None)
         if run is not None:
             statuses.append(run.report().levels[0].status)
     assert "infeasible" not in statuses

@@ -29,8 +29,9 @@ update's numbers, decides too late or wrongly. Here every level is an ALM constr
   :math:`\operatorname{dist}(c_r,\mathcal K)\le(1+\text{margin})\lVert\hat s_r\rVert`
   (:class:`~lexalm.cones.Enlarged`), :math:`\hat s` its estimates, and its multipliers and those of the levels above
   start again at 0: a fresh ALM on a feasible problem, whose multipliers stay bounded (``restart=False`` keeps them
-  warm instead: the frozen level's become those an update would give it, the levels above keep theirs). One level is
-  held at a time, the highest certified first. A shifted level is certified again where its enlarged set still misses
+  warm instead: the frozen level's become those an update would give it, the levels above keep theirs, and a level
+  above giving way certifies a stationary shifted level again). One level is held at a time, the highest certified
+  first. A shifted level is certified again where its enlarged set still misses
   by more than ``rtol`` of its shift (a hold cut short by ``hold_max`` reads the shift low): its shift then grows by
   what it misses, its own multipliers start again and the levels above keep theirs.
 
@@ -173,9 +174,8 @@ class Ladder(Method[LadderState]):
             to 0 (the paper's Theorem 1), which holds the levels above more tightly under Adam but makes a fixed step
             (SGD) unstable sooner. 0 (the default): a fixed ladder. Measured in ``docs/source/theory.rst``.
         restart: At a freeze the frozen level's multipliers and, the first time, those above start again at 0 (the
-            default). ``False``: its own become those an update would give it and the levels above keep theirs (what
-            the hold gave them is kept; a shift read low is met by the levels above giving way instead of a second
-            certificate: ``docs/source/theory.rst``).
+            default). ``False``: its own become those an update gives it, the levels above keep theirs, and a level
+            above giving way certifies a stationary shifted level again (``docs/source/theory.rst``).
     """
 
     name = "Ladder"
@@ -358,7 +358,8 @@ class Ladder(Method[LadderState]):
             levels[held] = replace(levels[held], held=count)
         else:
             for k, s in enumerate(levels):
-                if self._certified(s, tol, _shift_norm(view.tables, problem.levels[k]) if s.shifted else 0.0):
+                again = not self.restart and _giving(s, found[:k], self.quiet * tol, self.probe_count, self.eta)
+                if again or self._certified(s, tol, _shift_norm(view.tables, problem.levels[k]) if s.shifted else 0.0):
                     levels[k] = replace(s, phase="hold", held=0, norms=())
                     break
         return Advance(replace(state, levels=tuple(levels)), tuple(writes))
@@ -395,7 +396,7 @@ class Ladder(Method[LadderState]):
         for n in problem.levels[k]:
             est, before = tables.values("estimates", n), tables.values("shifts", n)
             if est is not None:  # (a shifted level's estimates are what its enlarged set still misses)
-                shift = est + before if levels[k].shifted and before is not None else est.clone()
+                shift = _refined(est, before if levels[k].shifted else None, self.restart)
                 more += [Write.allocate("shifts", n, tables.shape(n)), Write.rows("shifts", n, None, shift)]  # type: ignore[arg-type]
         more += _restarted(view, tables, k, not levels[k].shifted, self.restart)
         for n in problem.levels[k]:  # its estimates now measure what its enlarged set misses: they start again
@@ -464,6 +465,26 @@ def _restarted(view: View, tables: TablesView, k: int, first: bool, restart: boo
             warm = F.multipliers_from_shift(lam, est, view.penalties.tensors[n]).to(lam.dtype)
             out.append(Write.rows("multipliers", n, None, warm))
     return out
+
+
+def _giving(s: LevelState, above: Sequence[Evidence], bound: float, probes: int, eta: float) -> bool:
+    """Warm (``restart=False``): whether a shifted level is certified again because a level above gives way (not
+    quiet) while it is stationary at its last ``probes``: the shifted problem still infeasible, its rest split by the
+    penalties, the level's own miss only its share."""
+    stationary = s.phase == "open" and s.shifted and len(s.kappas) >= probes and max(s.kappas) <= eta
+    return stationary and not all(found.quiet(bound) for found in above)
+
+
+def _refined(est: Tensor, before: Tensor | None, restart: bool) -> Tensor:
+    """A frozen level's shifts: its estimates, or a shifted level's ``before`` plus what they miss; warm (not
+    ``restart``), only the rows that miss outward (along their frozen shift): a row inside its enlarged set reads the
+    margin's slack there, which is no miss."""
+    if before is None:
+        return est.clone()
+    if restart:
+        return before + est
+    out = (est * before).reshape(est.shape[0], -1).sum(1) > 0 if est.ndim else est * before > 0
+    return before + torch.where(out.reshape(-1, *[1] * (est.ndim - 1)) if est.ndim else out, est, 0.0)
 
 
 def _pushes(view: View, rows: Rows, name: str, cone: ConvexSet, params: list[Tensor], limit: int) -> Pushes:
