@@ -31,9 +31,9 @@ update's numbers, decides too late or wrongly. Here every level is an ALM constr
   start again at 0: a fresh ALM on a feasible problem, whose multipliers stay bounded (``restart=False`` keeps them
   warm instead: the frozen level's become those an update would give it, the levels above keep theirs, and a level
   above giving way certifies a stationary shifted level again). One level is held at a time, the highest certified
-  first. A shifted level is certified again where its enlarged set still misses
-  by more than ``rtol`` of its shift (a hold cut short by ``hold_max`` reads the shift low): its shift then grows by
-  what it misses, its own multipliers start again and the levels above keep theirs.
+  first. A shifted level is certified again where its enlarged set still misses by more than ``rtol`` of its shift (a
+  hold cut short by ``hold_max`` reads the shift low): its shift then grows by what it misses, its own multipliers
+  start again and the levels above keep theirs.
 
 Statuses: a shifted level "infeasible" (its largest frozen row shift above tol beyond its uncertainty: how far its
 estimate still moved at the end of its hold, what its enlarged set still misses, and, once the levels above are
