@@ -30,9 +30,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # (the toy car's KEY=VALUE parser of Ladder settings)
 from practical_problems import CASES, Case, case
 from practical_runs import LOOPS, OBJECTIVE_TOL, ORACLE_PENALTY, SHIFT_TOL, TOL, Run, loop, targets, train, truths
 
+from examples.toy_car.config import ladder_settings
 from lexalm import Ladder
 
 DEFAULT_LOOPS = [*LOOPS, "adam+idx"]
@@ -101,23 +103,10 @@ def _ladder(args: argparse.Namespace) -> Ladder | None:
         return None
     if args.method != "default":
         sys.exit("--ladder sets the default method's inexact regime: use it with --method default")
-    kw = {}
-    for item in args.ladder:
-        key, sep, value = item.partition("=")
-        if not sep:
-            sys.exit(f"--ladder takes KEY=VALUE, got {item!r}")
-        kw[key] = _setting(key, value)
-    try:
-        return Ladder(**kw)
-    except (TypeError, ValueError) as err:
-        sys.exit(f"--ladder: {err}")
-
-
-def _setting(key: str, value: str) -> bool | int | float:
-    """A ``--ladder`` value: ``true`` or ``false`` a bool, a count an int, another a float."""
-    if value.lower() in ("true", "false"):
-        return value.lower() == "true"
-    return int(value) if value.isdigit() and key in {"window", "probes", "hold", "hold_max"} else float(value)
+    try:  # (the toy car's --set ladder=... parser: true/false a bool, an integer an int, another a float)
+        return Ladder(**ladder_settings(",".join(args.ladder)))
+    except ValueError as err:
+        sys.exit(f"--{err}")
 
 
 class _Cache:

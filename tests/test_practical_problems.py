@@ -214,14 +214,19 @@ def test_the_default_s_ladder_settings_reach_its_inexact_regime():
 
 
 def test_a_ladder_setting_of_true_or_false_is_a_bool():
-    """benchmarks/practical.py --ladder restart=false: a bool (any case), a count an int, another number a float."""
+    """benchmarks/practical.py --ladder restart=false hold=3 growth=1: the flag a bool (any case), the count an int,
+    the ladder built with them; a value Ladder refuses exits naming it."""
+    import argparse
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("practical_cli", Path(pr.__file__).with_name("practical.py"))
     cli = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
     spec.loader.exec_module(cli)  # type: ignore[union-attr]
-    assert cli._setting("restart", "false") is False and cli._setting("restart", "TRUE") is True
-    assert cli._setting("hold", "3") == 3 and isinstance(cli._setting("growth", "1"), float)
+    ladder = cli._ladder(argparse.Namespace(method="default", ladder=["restart=FALSE", "hold=3", "growth=1"]))
+    assert ladder.restart is False and ladder.hold == 3 and ladder.growth == 1.0
+    assert cli._ladder(argparse.Namespace(method="default", ladder=["restart=true"])).restart is True
+    with pytest.raises(SystemExit, match=r"ladder.*restart"):
+        cli._ladder(argparse.Namespace(method="default", ladder=["restart=0"]))
 
 
 def test_an_indexed_run_s_shift_estimate_covers_every_row(monkeypatch):
